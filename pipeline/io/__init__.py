@@ -1,0 +1,1 @@
+"""All file I/O of the pipeline lives here (and in stages/)."""

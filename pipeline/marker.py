@@ -1,0 +1,548 @@
+"""Metric scale and the board (gravity) frame of one video from board detections + SfM.
+
+Main method: triangulate every board corner from all registered frames that see
+it (multi-view DLT, then Gauss-Newton on reprojection error), fit the similarity
+``world_from_sfm`` board-world <- SfM with Umeyama and MAD outlier rejection;
+its scale factor is metres per SfM unit. A bootstrap over frames gives the
+scale's uncertainty.
+
+The paper's method, for comparison: per frame, PnP gives the metric distance from
+the camera to the board, the SfM reconstruction the same distance in SfM units;
+the scale is the mean ratio over frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from pipeline.board import (
+    BoardDetection,
+    board_points,
+    board_pose,
+    resolve_symmetric,
+    spans_plane,
+)
+from pipeline.cameras import CameraSet, Intrinsics
+from pipeline.errors import ReconstructionError
+from pipeline.geometry import (
+    camera_centers,
+    make_transform,
+    similarity_scale,
+    transform_points,
+    umeyama,
+)
+from pipeline.params import BoardParams, MarkerParams
+
+SCHEMA = "neuralmeshing.marker/1"
+MIN_CORNERS_FIT = 6  # similarity from fewer (coplanar) corners is not worth reporting
+# Single detections closer than this to their corner's projection are never dropped:
+# sub-pixel disagreement is SfM pose noise, misdetections (occlusion) are pixels off.
+OBS_FLOOR_PX = 1.0
+
+
+@dataclass
+class Observations:
+    """Every corner seen in every frame, flattened (O observations of P corners in F frames)."""
+
+    frames: list[str]  # [F]
+    cam_from_sfm: np.ndarray  # [F, 4, 4]
+    intrinsics: list[Intrinsics]  # [F]
+    point_ids: np.ndarray  # [P] board corner ids
+    obs_point: np.ndarray  # [O] index into point_ids
+    obs_frame: np.ndarray  # [O] index into frames
+    obs_px: np.ndarray  # [O, 2] detected (distorted) pixels
+    obs_xy: np.ndarray  # [O, 2] undistorted normalised image coords
+
+
+def build_observations(detections: dict[str, BoardDetection], cameras: CameraSet) -> Observations:
+    frames = [n for n in cameras.names if n in detections]
+    idx = [cameras.index(n) for n in frames]
+    intr = [cameras.intrinsics_of(i) for i in idx]
+    ids = [detections[n].ids for n in frames]
+    px = [detections[n].corners_px for n in frames]
+    xy = [undistort_normalised(p, k) for p, k in zip(px, intr, strict=True)]
+    all_ids = np.concatenate(ids) if ids else np.zeros(0, int)
+    point_ids, obs_point = np.unique(all_ids, return_inverse=True)
+    return Observations(
+        frames=frames,
+        cam_from_sfm=cameras.cam_from_world[idx].reshape(-1, 4, 4),
+        intrinsics=intr,
+        point_ids=point_ids,
+        obs_point=obs_point.ravel(),
+        obs_frame=np.concatenate([np.full(len(i), f) for f, i in enumerate(ids)]).astype(int)
+        if ids
+        else np.zeros(0, int),
+        obs_px=np.concatenate(px) if px else np.zeros((0, 2)),
+        obs_xy=np.concatenate(xy) if xy else np.zeros((0, 2)),
+    )
+
+
+def undistort_normalised(px: np.ndarray, k: Intrinsics) -> np.ndarray:
+    """Distorted pixels [N, 2] -> ideal normalised image coords [N, 2]. OpenCV's default
+    stops after 5 iterations, visibly short with strong distortion: iterate to convergence."""
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-8)
+    pts = np.asarray(px, np.float64).reshape(-1, 1, 2)
+    return cv2.undistortPoints(pts, k.K, k.dist, None, None, None, crit).reshape(-1, 2)
+
+
+# --- triangulation -----------------------------------------------------------------
+
+
+def _conditioned_projections(cam_from_sfm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """-> (P [F, 3, 4] acting on conditioned points, sfm_from_cond 4x4).
+
+    DLT is algebraic: working around the camera centroid at unit spread keeps it
+    well conditioned whatever the SfM's arbitrary offset and scale.
+    """
+    c = camera_centers(cam_from_sfm)
+    c0 = c.mean(0)
+    d0 = float(np.sqrt(((c - c0) ** 2).sum(1).mean())) or 1.0
+    sfm_from_cond = make_transform(np.eye(3), c0, d0)
+    p = (cam_from_sfm @ sfm_from_cond)[:, :3, :]
+    return p / d0, sfm_from_cond  # a projection matrix is defined up to scale
+
+
+def triangulate(
+    obs: Observations,
+    obs_weights: np.ndarray | None = None,
+    min_views: int = 2,
+    iterations: int = 8,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate every corner; ``obs_weights`` [O] (bootstrap counts, 0 = unused).
+
+    Returns (points_sfm [P, 3], valid [P]): valid = seen in >= min_views
+    observations of positive weight, in front of those cameras.
+    """
+    n_pts = len(obs.point_ids)
+    w = np.ones(len(obs.obs_point)) if obs_weights is None else np.asarray(obs_weights, float)
+    n_views = np.bincount(obs.obs_point, weights=(w > 0).astype(float), minlength=n_pts)
+    p_all, sfm_from_cond = _conditioned_projections(obs.cam_from_sfm)
+    p = p_all[obs.obs_frame]  # [O, 3, 4]
+    x, y = obs.obs_xy[:, 0:1], obs.obs_xy[:, 1:2]
+    rows = np.stack([x * p[:, 2] - p[:, 0], y * p[:, 2] - p[:, 1]], 1)  # [O, 2, 4]
+    rows /= np.linalg.norm(rows, axis=2, keepdims=True)
+    outer = (rows[:, :, :, None] * rows[:, :, None, :]).sum(1)  # [O, 4, 4]
+    ata = _sum_by(obs.obs_point, w[:, None, None] * outer, n_pts)
+    valid = n_views >= min_views
+    ata[~valid] = np.eye(4)
+    _, vecs = np.linalg.eigh(ata)
+    h = vecs[:, :, 0]  # smallest eigenvalue's eigenvector [P, 4]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pts = h[:, :3] / h[:, 3:4]
+    valid &= np.isfinite(pts).all(1)
+    pts[~valid] = 0.0
+    pts = _gauss_newton(p, obs, pts, w, valid, iterations)
+    depth = np.einsum("oj,oj->o", p[:, 2, :3], pts[obs.obs_point]) + p[:, 2, 3]
+    behind = np.bincount(obs.obs_point, weights=((depth <= 0) & (w > 0)), minlength=n_pts)
+    valid &= behind == 0
+    return transform_points(sfm_from_cond, pts), valid
+
+
+def _gauss_newton(
+    p: np.ndarray, obs: Observations, pts: np.ndarray, w: np.ndarray, valid: np.ndarray, iters: int
+) -> np.ndarray:
+    """Minimise squared normalised reprojection error per point, all points at once."""
+    n_pts = len(pts)
+    for _ in range(iters):
+        xc = np.einsum("oij,oj->oi", p[:, :, :3], pts[obs.obs_point]) + p[:, :, 3]  # [O, 3]
+        z = xc[:, 2:3]
+        z = np.where(np.abs(z) < 1e-12, 1e-12, z)
+        r = xc[:, :2] / z - obs.obs_xy  # [O, 2]
+        dpi = np.zeros((len(z), 2, 3))
+        dpi[:, 0, 0] = dpi[:, 1, 1] = 1 / z[:, 0]
+        dpi[:, :, 2] = -xc[:, :2] / z**2
+        jac = dpi @ p[:, :, :3]  # [O, 2, 3]
+        jtj_o = (jac[..., None] * jac[:, :, None]).sum(1)  # [O, 3, 3]
+        jtj = _sum_by(obs.obs_point, w[:, None, None] * jtj_o, n_pts)
+        jtr = _sum_by(obs.obs_point, w[:, None] * (jac * r[..., None]).sum(1), n_pts)
+        jtj[~valid] = np.eye(3)
+        jtr[~valid] = 0.0
+        jtj += 1e-9 * np.trace(jtj, axis1=1, axis2=2)[:, None, None] * np.eye(3)  # LM damping
+        step = np.linalg.solve(jtj, -jtr[..., None])[..., 0]
+        pts = pts + step
+        if np.abs(step).max() < 1e-10:  # conditioned coords: unit spread
+            break
+    return pts
+
+
+def _sum_by(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Sum ``values`` [O, ...] into ``n`` bins by ``index`` [O] (bincount: faster than add.at)."""
+    flat = values.reshape(len(values), -1)
+    out = np.stack([np.bincount(index, flat[:, c], minlength=n) for c in range(flat.shape[1])], 1)
+    return out.reshape((n,) + values.shape[1:])
+
+
+def reprojection_errors_px(obs: Observations, points_sfm: np.ndarray) -> np.ndarray:
+    """Pixel distance of each observation from its triangulated corner's projection (with
+    the lens distortion). [O]"""
+    err = np.zeros(len(obs.obs_point))
+    for f, k in enumerate(obs.intrinsics):
+        sel = obs.obs_frame == f
+        if not sel.any():
+            continue
+        rvec = cv2.Rodrigues(obs.cam_from_sfm[f, :3, :3])[0]
+        proj, _ = cv2.projectPoints(
+            points_sfm[obs.obs_point[sel]], rvec, obs.cam_from_sfm[f, :3, 3], k.K, k.dist
+        )
+        err[sel] = np.linalg.norm(proj.reshape(-1, 2) - obs.obs_px[sel], axis=1)
+    return err
+
+
+# --- similarity fit ------------------------------------------------------------------
+
+
+def robust_similarity(
+    source: np.ndarray, target: np.ndarray, outlier_mad: float, floor: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Umeyama ``target_from_source`` rejecting points whose residual exceeds
+    median + outlier_mad * 1.4826 MAD (MAD floored at ``floor``, target units).
+
+    Returns (T 4x4, inliers [N] bool, residuals [N]).
+    """
+    inl = np.ones(len(source), bool)
+    for _ in range(20):
+        t = umeyama(source[inl], target[inl])
+        res = np.linalg.norm(transform_points(t, source) - target, axis=1)
+        med = np.median(res[inl])
+        mad = 1.4826 * np.median(np.abs(res[inl] - med))
+        new = res <= med + outlier_mad * max(mad, floor)
+        if new.sum() < MIN_CORNERS_FIT or np.array_equal(new, inl):
+            break
+        inl = new
+    return t, inl, res
+
+
+@dataclass
+class Fit:
+    world_from_sfm: np.ndarray  # 4x4
+    ids: np.ndarray  # [M] corners triangulated
+    points_sfm: np.ndarray  # [M, 3]
+    inliers: np.ndarray  # [M] bool
+    residuals_m: np.ndarray  # [M]
+    n_few_views: int
+    obs_used: np.ndarray  # [O] bool: observation kept by the per-observation outlier test
+
+
+def observation_residuals_px(obs: Observations, points_sfm: np.ndarray) -> np.ndarray:
+    """Reprojection error of each observation in ideal (undistorted) pixels. [O]
+
+    Cheap stand-in for :func:`reprojection_errors_px` (lens distortion changes pixel
+    distances by a few percent at most) used inside the outlier loop."""
+    pose = obs.cam_from_sfm[obs.obs_frame]  # [O, 4, 4]
+    xc = np.einsum("oij,oj->oi", pose[:, :3, :3], points_sfm[obs.obs_point]) + pose[:, :3, 3]
+    focal = np.array([[k.fx, k.fy] for k in obs.intrinsics])[obs.obs_frame]  # [O, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = (xc[:, :2] / xc[:, 2:3] - obs.obs_xy) * focal
+    return np.linalg.norm(r, axis=1)
+
+
+def triangulate_robust(
+    obs: Observations,
+    frame_weights: np.ndarray | None,
+    min_views: int,
+    outlier_mad: float,
+    floor_px: float = OBS_FLOOR_PX,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`triangulate`, dropping single observations whose reprojection error is past
+    max(median + outlier_mad * 1.4826 MAD, floor_px) over all used observations, and again.
+
+    A corner the detector misplaces in a few frames (the object occluding its
+    neighbourhood) keeps its good views instead of being lost as a whole.
+    Returns (points_sfm [P, 3], valid [P], obs_used [O] bool).
+    """
+    w0 = np.ones(len(obs.obs_point)) if frame_weights is None else frame_weights[obs.obs_frame]
+    used = w0 > 0
+    pts, valid = triangulate(obs, w0, min_views)
+    for _ in range(3):
+        res = observation_residuals_px(obs, pts)
+        ok = used & valid[obs.obs_point]
+        if ok.sum() < 2:
+            break
+        med = np.median(res[ok])
+        mad = 1.4826 * np.median(np.abs(res[ok] - med))
+        new = (w0 > 0) & (res <= max(med + outlier_mad * mad, floor_px))
+        if np.array_equal(new, used):
+            break
+        used = new
+        pts, valid = triangulate(obs, w0 * used, min_views)
+    return pts, valid, used & valid[obs.obs_point]
+
+
+def fit_world_from_sfm(
+    obs: Observations,
+    board: BoardParams,
+    params: MarkerParams,
+    weights: np.ndarray | None = None,
+    obs_used: np.ndarray | None = None,
+) -> Fit | None:
+    """Triangulate (frame ``weights`` [F]) and fit the board. ``obs_used`` [O]: keep
+    this observation selection instead of running the per-observation outlier test."""
+    if obs_used is None:
+        pts, valid, obs_used = triangulate_robust(
+            obs, weights, params.min_views_per_corner, params.outlier_mad
+        )
+    else:
+        w = obs_used * (1.0 if weights is None else weights[obs.obs_frame])
+        pts, valid = triangulate(obs, w, params.min_views_per_corner)
+    ids = obs.point_ids[valid]
+    if len(ids) < MIN_CORNERS_FIT or not spans_plane(board, ids):
+        return None
+    # floor: a residual spread below 0.1 % of a square is noise-free data, not a signal
+    t, inl, res = robust_similarity(
+        pts[valid], board_points(board)[ids], params.outlier_mad, 1e-3 * board.square_m
+    )
+    return Fit(t, ids, pts[valid], inl, res, int((~valid).sum()), obs_used)
+
+
+def bootstrap_scales(
+    obs: Observations, board: BoardParams, params: MarkerParams, obs_used: np.ndarray
+) -> np.ndarray:
+    """Scale of the fit on frames resampled with replacement, keeping the observation
+    selection ``obs_used`` [O] of the full fit. [<= params.bootstrap]"""
+    rng = np.random.default_rng(params.seed)
+    n = len(obs.frames)
+    out = []
+    for _ in range(params.bootstrap):
+        weights = np.bincount(rng.integers(0, n, n), minlength=n).astype(float)
+        fit = fit_world_from_sfm(obs, board, params, weights, obs_used)
+        if fit is not None:
+            out.append(similarity_scale(fit.world_from_sfm))
+    return np.array(out)
+
+
+# --- board pose (PnP) and the paper's scale ------------------------------------------
+
+
+@dataclass
+class PaperScale:
+    scale: float  # mean per-frame ratio, metres per SfM unit
+    std: float  # of the per-frame ratios
+    ratios: np.ndarray  # [F used]
+    # Scale of the similarity taking the SfM camera centres onto the PnP (metric)
+    # ones: a global estimate, where the triangulation is local to the board.
+    # Their gap measures how far the SfM model is from a similarity of the truth.
+    centres_scale: float | None = None
+
+
+def paper_scale(
+    obs: Observations,
+    detections: dict[str, BoardDetection],
+    board: BoardParams,
+    point_world: np.ndarray,
+    point_sfm: np.ndarray,
+) -> PaperScale | None:
+    """S = |P| / |P_sfm| per frame (camera-to-board-point distance, metric by PnP over
+    SfM), averaged over frames. ``point_*``: the same board point in both frames.
+    Frames whose corners cannot fix a pose (too few, on one line) are left out."""
+    ratios, c_sfm, c_metric = [], [], []
+    centres = camera_centers(obs.cam_from_sfm)
+    for f, name in enumerate(obs.frames):
+        det = detections[name]
+        if len(det) < MIN_CORNERS_FIT or not spans_plane(board, det.ids):
+            continue
+        try:
+            cam_from_world, _ = board_pose(det, board, obs.intrinsics[f])
+        except (ReconstructionError, cv2.error):
+            continue
+        c_world = camera_centers(cam_from_world[None])[0]
+        c_sfm.append(centres[f])
+        c_metric.append(c_world)
+        ratios.append(
+            np.linalg.norm(c_world - point_world) / np.linalg.norm(centres[f] - point_sfm)
+        )
+    if not ratios:
+        return None
+    ratios = np.array(ratios)
+    std = float(ratios.std(ddof=1)) if len(ratios) > 1 else 0.0
+    centres_scale = (
+        similarity_scale(umeyama(np.array(c_sfm), np.array(c_metric))) if len(c_sfm) >= 3 else None
+    )
+    return PaperScale(float(ratios.mean()), std, ratios, centres_scale)
+
+
+# --- the result ----------------------------------------------------------------------
+
+
+def _stats(x: np.ndarray, *keys: str) -> dict:
+    x = np.asarray(x, float)
+    funcs = {"median": np.median, "rms": lambda v: np.sqrt(np.mean(v**2)), "max": np.max}
+    return {k: (float(funcs[k](x)) if len(x) else None) for k in keys}
+
+
+@dataclass
+class MarkerResult:
+    video: str
+    scaled: bool
+    board: BoardParams
+    world_from_sfm: np.ndarray  # 4x4; identity when unscaled
+    frames_detected: list[str]
+    n_frames_searched: int
+    scale: float | None = None  # metres per SfM unit
+    scale_sigma_bootstrap: float | None = None  # std over frames resampled: noise only
+    scale_sigma_systematic: float | None = None  # params.systematic_rel_sigma * scale
+    n_corners_used: int = 0
+    n_corners_rejected: int = 0  # by the outlier test
+    n_corners_few_views: int = 0  # seen in fewer than min_views_per_corner frames
+    n_observations_rejected: int = 0  # single corner detections past the outlier test
+    fit_residuals_m: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [n_used]
+    reprojection_px: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [O used]
+    paper: PaperScale | None = None
+    reason: str | None = None  # why unscaled
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def scale_sigma(self) -> float | None:
+        """sqrt(bootstrap^2 + model^2 + systematic^2), metres per SfM unit."""
+        parts = [self.scale_sigma_bootstrap, self.scale_sigma_model, self.scale_sigma_systematic]
+        parts = [x for x in parts if x is not None]
+        return float(np.sqrt(sum(x * x for x in parts))) if parts else None
+
+    @property
+    def scale_rel_sigma(self) -> float | None:
+        return None if self.scale_sigma is None else self.scale_sigma / self.scale
+
+    @property
+    def scale_sigma_model(self) -> float | None:
+        """|board-local scale - camera-centres scale|: the part of the error that
+        resampling frames cannot see (the SfM model is not exactly a similarity
+        of the scene, e.g. a slightly wrong focal length bends its depth scale)."""
+        p = self.paper
+        return None if p is None or p.centres_scale is None else abs(p.centres_scale - self.scale)
+
+    @property
+    def disagreement_rel(self) -> float | None:
+        """(paper - main) / main."""
+        return None if self.paper is None else (self.paper.scale - self.scale) / self.scale
+
+    def to_dict(self) -> dict:
+        paper = self.paper
+        return {
+            "schema": SCHEMA,
+            "video": self.video,
+            "scaled": self.scaled,
+            "reason": self.reason,
+            "board": self.board.model_dump(),
+            "world_from_sfm": np.asarray(self.world_from_sfm).tolist(),
+            "scale": self.scale,
+            "scale_sigma": self.scale_sigma,
+            "scale_rel_sigma": self.scale_rel_sigma,
+            "scale_sigma_bootstrap": self.scale_sigma_bootstrap,
+            "scale_sigma_model": self.scale_sigma_model,
+            "scale_sigma_systematic": self.scale_sigma_systematic,
+            "camera_centres_scale": paper.centres_scale if paper else None,
+            "n_frames_searched": self.n_frames_searched,
+            "n_frames_detected": len(self.frames_detected),
+            "frames_detected": list(self.frames_detected),
+            "n_corners_used": self.n_corners_used,
+            "n_corners_rejected": self.n_corners_rejected,
+            "n_corners_few_views": self.n_corners_few_views,
+            "n_observations_rejected": self.n_observations_rejected,
+            "fit_residual_m": _stats(self.fit_residuals_m, "median", "rms", "max"),
+            "reprojection_px": _stats(self.reprojection_px, "median", "rms"),
+            "paper_method": {
+                "scale": paper.scale if paper else None,
+                "n_frames": len(paper.ratios) if paper else 0,
+                "std": paper.std if paper else None,
+            },
+            "disagreement_rel": self.disagreement_rel,
+            "warnings": list(self.warnings),
+        }
+
+    def metrics(self) -> dict:
+        """Flat numbers for ``dvc metrics``."""
+        d = self.to_dict()
+        return {
+            "scaled": self.scaled,
+            "scale": self.scale,
+            "scale_rel_sigma": self.scale_rel_sigma,
+            "disagreement_rel": self.disagreement_rel,
+            "fit_residual_rms_m": d["fit_residual_m"]["rms"],
+            "reprojection_rms_px": d["reprojection_px"]["rms"],
+            "n_frames_detected": len(self.frames_detected),
+            "n_corners_used": self.n_corners_used,
+        }
+
+
+def estimate_marker(
+    detections: dict[str, BoardDetection],
+    cameras: CameraSet,
+    params: MarkerParams,
+    video: str = "",
+) -> MarkerResult:
+    """``world_from_sfm`` from board detections in the registered frames of ``cameras``.
+
+    ``detections``: frame name -> detection, for every frame where the board was
+    found (frames not in ``cameras`` are ignored). Raises ReconstructionError when
+    the board is not usable, unless ``params.required`` is false: then the result
+    is explicitly unscaled.
+    """
+    board = params.board
+    detections = {n: d for n, d in detections.items() if n in cameras.names}
+    frames = [n for n in cameras.names if n in detections]
+    base = {"video": video, "board": board, "frames_detected": frames,
+            "n_frames_searched": len(cameras)}  # fmt: skip
+    warnings = []
+    if any(d.ambiguous for d in detections.values()):
+        detections = resolve_symmetric(detections, cameras, board)
+        warnings.append(
+            f"board {board.squares_x}x{board.squares_y} squares is 180-degree symmetric "
+            "(squares_x + squares_y even): the world frame is fixed only up to that rotation; "
+            "use an odd+even board or a ChArUco board"
+        )
+    fit = None
+    if len(frames) >= params.min_frames:
+        obs = build_observations(detections, cameras)
+        fit = fit_world_from_sfm(obs, board, params)
+    if fit is None:
+        what = (
+            f"board found in {len(frames)} of {len(cameras)} registered frames "
+            f"(marker.min_frames = {params.min_frames})"
+            if len(frames) < params.min_frames
+            else f"fewer than {MIN_CORNERS_FIT} board corners were seen in "
+            f">= {params.min_views_per_corner} frames ({len(frames)} frames with a board)"
+        )
+        reason = (
+            f"{what}: check marker.board (kind {board.kind!r}; squares_x/squares_y count "
+            "squares, not inner corners; for ChArUco also dictionary, marker_m and "
+            "legacy_pattern, true for boards with an even number of rows printed by OpenCV "
+            "< 4.6 or calib.io) and that the board is visible (a checkerboard: all of it), "
+            "sharp and not too oblique in enough frames"
+        )
+        if params.required:
+            raise ReconstructionError(reason + "; or set marker.required: false to go on unscaled")
+        return MarkerResult(scaled=False, world_from_sfm=np.eye(4), reason=reason,
+                            warnings=warnings, **base)  # fmt: skip
+    scale = similarity_scale(fit.world_from_sfm)
+    boots = bootstrap_scales(obs, board, params, fit.obs_used) if params.bootstrap else np.zeros(0)
+    used = np.isin(obs.point_ids, fit.ids[fit.inliers])[obs.obs_point]  # [O]
+    reproj = reprojection_errors_px(obs, _points_by_index(obs, fit))[used & fit.obs_used]
+    fitted = np.isin(obs.point_ids, fit.ids)[obs.obs_point]
+    point_world = board_points(board)[fit.ids[fit.inliers]].mean(0)
+    point_sfm = fit.points_sfm[fit.inliers].mean(0)
+    paper = paper_scale(obs, detections, board, point_world, point_sfm)
+    return MarkerResult(
+        scaled=True,
+        world_from_sfm=fit.world_from_sfm,
+        scale=scale,
+        scale_sigma_bootstrap=float(boots.std(ddof=1)) if len(boots) > 1 else None,
+        scale_sigma_systematic=params.systematic_rel_sigma * scale,
+        n_corners_used=int(fit.inliers.sum()),
+        n_corners_rejected=int((~fit.inliers).sum()),
+        n_corners_few_views=fit.n_few_views,
+        n_observations_rejected=int((fitted & ~fit.obs_used).sum()),
+        fit_residuals_m=fit.residuals_m[fit.inliers],
+        reprojection_px=reproj,
+        paper=paper,
+        warnings=warnings,
+        **base,
+    )
+
+
+def _points_by_index(obs: Observations, fit: Fit) -> np.ndarray:
+    """Triangulated points laid out like obs.point_ids (zeros where not triangulated)."""
+    out = np.zeros((len(obs.point_ids), 3))
+    out[np.searchsorted(obs.point_ids, fit.ids)] = fit.points_sfm
+    return out

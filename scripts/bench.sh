@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# Benchmarks and slow tests (not part of CI's default run); results in benchmarks/results/.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+export PATH="$PWD/.venv/bin:$PATH"
+python -m pytest -m slow "$@"
+for b in benchmarks/bench_*.py; do python "$b"; done

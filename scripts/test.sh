@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# Fresh machine -> tests: set up, lint, then the default (not slow) test suite.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+export PATH="$PWD/.venv/bin:$PATH"
+ruff check pipeline stages tests benchmarks
+python -m pytest "$@"

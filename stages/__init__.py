@@ -1,0 +1,1 @@
+"""One thin entry module per DVC stage: parse args, load params, call pipeline, write outputs."""

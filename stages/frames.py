@@ -1,0 +1,92 @@
+"""DVC stage `frames` (per video): decode, sample, reject blur, resize, write frames + manifest.
+
+    python -m stages.frames --video upright --in-video data/videos/upright.mp4 \
+        --out-frames data/frames/upright --out-metrics data/metrics/frames/upright.json
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import cv2
+from tqdm import tqdm
+
+from pipeline.errors import InputError
+from pipeline.frames import best_per_interval, decide, frame_name
+from pipeline.io.atomic import atomic_dir, write_json
+from pipeline.io.video import iter_frames, probe_fps
+from pipeline.params import FramesParams, load_params
+from stages._common import run_stage, split_paths, stage_parser
+
+
+def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video: str) -> None:
+    fp: FramesParams = params["frames"]
+    source = inputs["video"]
+    source_fps = probe_fps(source)
+    # An image folder has no clock: its images are frames at the sampling rate.
+    decoded = iter_frames(source, folder_fps=fp.fps or 1.0)
+    stream = ((f.index, f.time_s, f.name, f.image) for f in decoded)
+    progress = tqdm(stream, desc=f"frames {video}", unit="frame", file=sys.stderr)
+    candidates = decide(list(best_per_interval(progress, fp.fps, fp.max_side_px)), fp)
+    kept = [c for c in candidates if c.kept]
+    if len(kept) < fp.min_frames:
+        raise InputError(
+            f"only {len(kept)} usable frames (of {len(candidates)} sampled) from {source}; "
+            f"need frames.min_frames={fp.min_frames}: record a longer video, raise frames.fps, "
+            "or reduce motion blur"
+        )
+    names = [frame_name(c, fp.image_ext) for c in candidates]
+    if len(set(names)) != len(names):
+        raise InputError(f"{source}: two images share a file stem; rename them")
+    first = candidates[0]
+    out_h, out_w = first.image.shape[:2]
+    manifest = {
+        "schema": "neuralmeshing.frames/1",
+        "video": video,
+        "source": str(source),
+        "source_fps": source_fps,
+        "sample_fps": fp.fps,
+        "size_px": [out_w, out_h],
+        "scale": first.scale,
+        "frames": [
+            {
+                "name": name,
+                "source_index": c.source_index,
+                "source_name": c.source_name,
+                "time_s": round(c.time_s, 6),
+                "sharpness": round(c.sharpness, 3),
+                "kept": c.kept,
+                "reason": c.reason,
+            }
+            for c, name in zip(candidates, names, strict=True)
+        ],
+    }
+    with atomic_dir(outputs["frames"]) as tmp:
+        (tmp / "images").mkdir()
+        for c, name in zip(candidates, names, strict=True):
+            if c.kept and not cv2.imwrite(str(tmp / "images" / name), c.image):
+                raise InputError(f"could not write frame {name}")
+        write_json(tmp / "manifest.json", manifest)
+    write_json(
+        outputs["metrics"],
+        {
+            "sampled": len(candidates),
+            "kept": len(kept),
+            "rejected_blur": sum(1 for c in candidates if c.reason and "blur" in c.reason),
+            "width_px": out_w,
+            "height_px": out_h,
+        },
+    )
+
+
+def cli(argv: list[str] | None = None) -> int:
+    args = stage_parser(__doc__, ["video"], ["frames", "metrics"]).parse_args(argv)
+    inputs, outputs = split_paths(args)
+    return run_stage(
+        "frames", args.video, lambda: main(load_params(args.params, "frames"), inputs, outputs, args.video)
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
