@@ -37,7 +37,9 @@ stages:
         - data/frames/${key}
         - stages/sfm.py
         - pipeline/sfm.py
+        - pipeline/cameras.py
         - pipeline/io/cameras.py
+        - pipeline/io/stage_inputs.py
       params:
         - sfm
         - videos.${key}.cameras
@@ -62,6 +64,9 @@ stages:
         - stages/marker.py
         - pipeline/marker.py
         - pipeline/board.py
+        - pipeline/cameras.py
+        - pipeline/geometry.py
+        - pipeline/io/stage_inputs.py
       params:
         - marker
       outs:

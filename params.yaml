@@ -24,12 +24,12 @@ frames:
 
 sfm:
   matcher: sequential   # sequential | exhaustive
-  overlap: 10
+  overlap: 6
   loop_closure_stride: 4
   mapper: global        # global (GLOMAP) | incremental
   fallback_incremental: true
   min_registered_ratio: 0.8
-  max_num_features: 8192
+  max_num_features: 4096
   max_image_size_px: 1600
   refine_principal_point: false
   num_threads: -1

@@ -30,10 +30,10 @@ from pipeline.cameras import CameraSet  # noqa: E402
 from pipeline.geometry import pose_errors  # noqa: E402
 from pipeline.io.atomic import write_json  # noqa: E402
 from pipeline.io.cameras import known_cameras_for_frames, read_known_cameras  # noqa: E402
+from pipeline.io.stage_inputs import frame_image_size, read_frames  # noqa: E402
 from pipeline.params import FramesParams, SfmParams  # noqa: E402
 from pipeline.sfm import run_sfm  # noqa: E402
 from stages import frames as frames_stage  # noqa: E402
-from stages.sfm import frame_image_size, read_frames  # noqa: E402
 
 CONFIGS = {
     "sequential+global": {"matcher": "sequential", "mapper": "global"},

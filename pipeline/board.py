@@ -23,7 +23,7 @@ world here is OpenCV's frame flipped in y: our corner (i, j) is OpenCV's corner
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -318,6 +318,29 @@ def board_pose(det: BoardDetection, board: BoardParams, k: Intrinsics) -> tuple[
     proj, _ = cv2.projectPoints(obj, rvec, tvec, k.K, k.dist)
     rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
     return make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel()), rms
+
+
+def calibrate_from_board(
+    detections: list[BoardDetection], board: BoardParams, guess: Intrinsics
+) -> Intrinsics | None:
+    """Zhang calibration from the board views alone (principal point and k3 fixed,
+    like the SfM camera): intrinsics independent of SfM, to check its metric."""
+    usable = [d for d in detections if len(d) >= 8 and spans_plane(board, d.ids)]
+    if len(usable) < 5:
+        return None
+    obj = [board_points(board)[d.ids].astype(np.float32) for d in usable]
+    img = [d.corners_px.astype(np.float32).reshape(-1, 1, 2) for d in usable]
+    flags = (cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_PRINCIPAL_POINT
+             | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST)  # fmt: skip
+    try:
+        _, k, dist, _, _ = cv2.calibrateCamera(
+            obj, img, (guess.width, guess.height), guess.K.copy(), guess.dist.copy(), flags=flags
+        )
+    except cv2.error:
+        return None
+    d = dist.ravel()
+    return replace(guess, fx=float(k[0, 0]), fy=float(k[1, 1]), k1=float(d[0]), k2=float(d[1]),
+                   p1=0.0, p2=0.0, k3=0.0)  # fmt: skip
 
 
 def resolve_symmetric(

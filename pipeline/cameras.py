@@ -120,7 +120,9 @@ class CameraSet:
     def subset(self, names: list[str]) -> CameraSet:
         idx = [self.index(n) for n in names]
         intr = self.intrinsics if len(self.intrinsics) == 1 else [self.intrinsics[i] for i in idx]
-        return replace(self, intrinsics=intr, names=list(names), cam_from_world=self.cam_from_world[idx])
+        return replace(
+            self, intrinsics=intr, names=list(names), cam_from_world=self.cam_from_world[idx]
+        )
 
     # --- our JSON schema (pipeline.io.cameras writes it to disk) -----------------
     def to_dict(self) -> dict:
@@ -156,13 +158,16 @@ class CameraSet:
         )
 
     def to_transforms_json(self, image_prefix: str) -> dict:
-        """nerfstudio / instant-ngp ``transforms.json``: camera-to-world, OpenGL axes."""
+        """nerfstudio / instant-ngp ``transforms.json``: camera-to-world, OpenGL axes.
+
+        Those tools (like COLMAP) put pixel centres at +0.5, so the principal point
+        is written half a pixel larger than ours (OpenCV: centres at integers)."""
         k = self.intrinsics[0]
         per_frame = len(self.intrinsics) > 1
 
         def intr_fields(ki: Intrinsics) -> dict:
             return {
-                "fl_x": ki.fx, "fl_y": ki.fy, "cx": ki.cx, "cy": ki.cy,
+                "fl_x": ki.fx, "fl_y": ki.fy, "cx": ki.cx + 0.5, "cy": ki.cy + 0.5,
                 "w": ki.width, "h": ki.height,
                 "k1": ki.k1, "k2": ki.k2, "p1": ki.p1, "p2": ki.p2, "k3": ki.k3,
             }  # fmt: skip

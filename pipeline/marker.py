@@ -22,6 +22,7 @@ from pipeline.board import (
     BoardDetection,
     board_points,
     board_pose,
+    calibrate_from_board,
     resolve_symmetric,
     spans_plane,
 )
@@ -321,10 +322,6 @@ class PaperScale:
     scale: float  # mean per-frame ratio, metres per SfM unit
     std: float  # of the per-frame ratios
     ratios: np.ndarray  # [F used]
-    # Scale of the similarity taking the SfM camera centres onto the PnP (metric)
-    # ones: a global estimate, where the triangulation is local to the board.
-    # Their gap measures how far the SfM model is from a similarity of the truth.
-    centres_scale: float | None = None
 
 
 def paper_scale(
@@ -337,7 +334,7 @@ def paper_scale(
     """S = |P| / |P_sfm| per frame (camera-to-board-point distance, metric by PnP over
     SfM), averaged over frames. ``point_*``: the same board point in both frames.
     Frames whose corners cannot fix a pose (too few, on one line) are left out."""
-    ratios, c_sfm, c_metric = [], [], []
+    ratios = []
     centres = camera_centers(obs.cam_from_sfm)
     for f, name in enumerate(obs.frames):
         det = detections[name]
@@ -348,8 +345,6 @@ def paper_scale(
         except (ReconstructionError, cv2.error):
             continue
         c_world = camera_centers(cam_from_world[None])[0]
-        c_sfm.append(centres[f])
-        c_metric.append(c_world)
         ratios.append(
             np.linalg.norm(c_world - point_world) / np.linalg.norm(centres[f] - point_sfm)
         )
@@ -357,10 +352,38 @@ def paper_scale(
         return None
     ratios = np.array(ratios)
     std = float(ratios.std(ddof=1)) if len(ratios) > 1 else 0.0
-    centres_scale = (
-        similarity_scale(umeyama(np.array(c_sfm), np.array(c_metric))) if len(c_sfm) >= 3 else None
-    )
-    return PaperScale(float(ratios.mean()), std, ratios, centres_scale)
+    return PaperScale(float(ratios.mean()), std, ratios)
+
+
+def centres_scale(
+    obs: Observations, detections: dict[str, BoardDetection], board: BoardParams
+) -> float | None:
+    """Scale of the similarity taking the SfM camera centres onto metric ones from
+    PnP with intrinsics calibrated on the board alone (not SfM's).
+
+    A global estimate independent of the SfM intrinsics, where the triangulation
+    is local to the board: their gap shows how far the SfM model is from a
+    similarity of the scene (a slightly wrong focal length or distortion bends
+    its depth scale), which resampling frames cannot see.
+    """
+    dets = [detections[n] for n in obs.frames]
+    k_board = calibrate_from_board(dets, board, obs.intrinsics[0])
+    if k_board is None:
+        return None
+    c_sfm, c_metric = [], []
+    centres = camera_centers(obs.cam_from_sfm)
+    for f, det in enumerate(dets):
+        if len(det) < MIN_CORNERS_FIT or not spans_plane(board, det.ids):
+            continue
+        try:
+            cam_from_world, _ = board_pose(det, board, k_board)
+        except (ReconstructionError, cv2.error):
+            continue
+        c_sfm.append(centres[f])
+        c_metric.append(camera_centers(cam_from_world[None])[0])
+    if len(c_sfm) < 3:
+        return None
+    return similarity_scale(umeyama(np.array(c_sfm), np.array(c_metric)))
 
 
 # --- the result ----------------------------------------------------------------------
@@ -383,6 +406,7 @@ class MarkerResult:
     scale: float | None = None  # metres per SfM unit
     scale_sigma_bootstrap: float | None = None  # std over frames resampled: noise only
     scale_sigma_systematic: float | None = None  # params.systematic_rel_sigma * scale
+    centres_scale: float | None = None  # see centres_scale()
     n_corners_used: int = 0
     n_corners_rejected: int = 0  # by the outlier test
     n_corners_few_views: int = 0  # seen in fewer than min_views_per_corner frames
@@ -406,11 +430,8 @@ class MarkerResult:
 
     @property
     def scale_sigma_model(self) -> float | None:
-        """|board-local scale - camera-centres scale|: the part of the error that
-        resampling frames cannot see (the SfM model is not exactly a similarity
-        of the scene, e.g. a slightly wrong focal length bends its depth scale)."""
-        p = self.paper
-        return None if p is None or p.centres_scale is None else abs(p.centres_scale - self.scale)
+        """|board-local scale - camera-centres scale| (see centres_scale)."""
+        return None if self.centres_scale is None else abs(self.centres_scale - self.scale)
 
     @property
     def disagreement_rel(self) -> float | None:
@@ -432,7 +453,7 @@ class MarkerResult:
             "scale_sigma_bootstrap": self.scale_sigma_bootstrap,
             "scale_sigma_model": self.scale_sigma_model,
             "scale_sigma_systematic": self.scale_sigma_systematic,
-            "camera_centres_scale": paper.centres_scale if paper else None,
+            "camera_centres_scale": self.centres_scale,
             "n_frames_searched": self.n_frames_searched,
             "n_frames_detected": len(self.frames_detected),
             "frames_detected": list(self.frames_detected),
@@ -529,6 +550,7 @@ def estimate_marker(
         scale=scale,
         scale_sigma_bootstrap=float(boots.std(ddof=1)) if len(boots) > 1 else None,
         scale_sigma_systematic=params.systematic_rel_sigma * scale,
+        centres_scale=centres_scale(obs, detections, board),
         n_corners_used=int(fit.inliers.sum()),
         n_corners_rejected=int((~fit.inliers).sum()),
         n_corners_few_views=fit.n_few_views,

@@ -47,14 +47,14 @@ class FramesParams(Section):
 
 class SfmParams(Section):
     matcher: Literal["sequential", "exhaustive"] = "sequential"
-    overlap: int = Field(10, ge=1, description="sequential: frames matched ahead of each frame")
+    overlap: int = Field(6, ge=1, description="sequential: frames matched ahead of each frame")
     loop_closure_stride: int = Field(
         4, ge=0, description="sequential: also match every k-th frame exhaustively (0 = off)"
     )
     mapper: Literal["global", "incremental"] = "global"
     fallback_incremental: bool = True
     min_registered_ratio: float = Field(0.8, gt=0, le=1)
-    max_num_features: int = Field(8192, ge=256)
+    max_num_features: int = Field(4096, ge=256)
     max_image_size_px: int = Field(1600, ge=256)
     refine_principal_point: bool = False
     num_threads: int = -1

@@ -37,14 +37,16 @@ from pipeline.params import SfmParams
 log = logging.getLogger(__name__)
 
 # GLOMAP: positioning and BA on a subset of tracks (enough per view), the rest is
-# retriangulated at the end; with 2 BA rounds this is ~4x faster than the
-# defaults at the same pose accuracy (fox: 0.67 deg median either way).
-GLOBAL_TRACKS_PER_VIEW = 500
+# retriangulated at the end. 200 tracks per view and 2 BA rounds: mapping a
+# 60-frame 640x480 capture 17 s -> 8.9 s against 500, same pose accuracy
+# (0.030 deg, 0.15 mm median); the defaults are ~4x slower still.
+GLOBAL_TRACKS_PER_VIEW = 200
 GLOBAL_BA_ITERATIONS = 2
 
-# SIFT starts on the image upsampled 2x (COLMAP's default): small frames need the
-# fine-scale features.
-SIFT_FIRST_OCTAVE = -1
+# SIFT on the frame as it is (COLMAP's default -1 upsamples it 2x first): 4x less
+# extraction and matching time (60 frames: 25 s -> 6 s) for the same pose accuracy
+# on 640x480 captures, where the finest octave adds mostly noisy keypoints.
+SIFT_FIRST_OCTAVE = 0
 
 FAILURE_HINT = (
     "SfM needs textured surfaces (add a patterned cloth or newspaper under the object), "

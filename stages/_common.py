@@ -11,7 +11,9 @@ from pathlib import Path
 from pipeline.errors import NeuralMeshingError
 
 
-def stage_parser(description: str, inputs: list[str], outputs: list[str]) -> argparse.ArgumentParser:
+def stage_parser(
+    description: str, inputs: list[str], outputs: list[str]
+) -> argparse.ArgumentParser:
     """``--params``, ``--video`` and one ``--in-NAME`` / ``--out-NAME`` path per input/output."""
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--params", default="params.yaml", type=Path)

@@ -83,9 +83,11 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video:
 def cli(argv: list[str] | None = None) -> int:
     args = stage_parser(__doc__, ["video"], ["frames", "metrics"]).parse_args(argv)
     inputs, outputs = split_paths(args)
-    return run_stage(
-        "frames", args.video, lambda: main(load_params(args.params, "frames"), inputs, outputs, args.video)
-    )
+
+    def run() -> None:
+        main(load_params(args.params, "frames"), inputs, outputs, args.video)
+
+    return run_stage("frames", args.video, run)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,6 @@ plus a flat metrics file for ``dvc metrics``.
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -22,7 +21,8 @@ from tqdm import tqdm
 from pipeline.board import BoardDetection, detect_board
 from pipeline.cameras import CameraSet
 from pipeline.errors import InputError
-from pipeline.io.atomic import read_json, write_json
+from pipeline.io.atomic import write_json
+from pipeline.io.stage_inputs import read_cameras, read_frames
 from pipeline.marker import MarkerResult, estimate_marker
 from pipeline.params import BoardParams, MarkerParams, load_params
 from stages._common import run_stage, split_paths, stage_parser
@@ -34,33 +34,6 @@ OUTPUTS = ["marker", "metrics"]
 # images; on the 2-core dev machine: 43 -> 27 ms per 640x480 frame (read + detect),
 # at 1280x960 a gain only when OpenCV's own threads are idle. Processes (loky) were slower.
 N_JOBS = 2
-
-
-def _read_json(path: Path, what: str):
-    try:
-        return read_json(path)
-    except FileNotFoundError:
-        raise InputError(f"{what} {path} not found: run the previous stage first") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise InputError(
-            f"{what} {path} is not valid JSON ({err}): rerun the stage that wrote it"
-        ) from None
-
-
-def load_cameras(sfm_dir: Path) -> CameraSet:
-    data = _read_json(sfm_dir / "cameras.json", "SfM cameras")
-    try:
-        return CameraSet.from_dict(data)
-    except (KeyError, TypeError, ValueError) as err:
-        raise InputError(f"{sfm_dir / 'cameras.json'} is not a cameras file ({err!r})") from None
-
-
-def kept_frames(frames_dir: Path) -> list[str]:
-    manifest = _read_json(frames_dir / "manifest.json", "frames manifest")
-    try:
-        return [f["name"] for f in manifest["frames"] if f.get("kept", False)]
-    except (KeyError, TypeError) as err:
-        raise InputError(f"{frames_dir / 'manifest.json'}: no frames list ({err!r})") from None
 
 
 def _detect_file(
@@ -99,8 +72,8 @@ def detect_frames(
 
 
 def run(marker: MarkerParams, frames_dir: Path, sfm_dir: Path, video: str) -> MarkerResult:
-    cameras = load_cameras(sfm_dir)
-    kept = kept_frames(frames_dir)
+    cameras = read_cameras(sfm_dir)
+    kept = [f["name"] for f in read_frames(frames_dir)[1]]
     names = [n for n in kept if n in cameras.names]  # unregistered frames are skipped
     if not names:
         raise InputError(

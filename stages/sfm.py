@@ -20,11 +20,9 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
-
 from pipeline.cameras import CameraSet
-from pipeline.errors import InputError, ParamsError
-from pipeline.io.atomic import atomic_dir, read_json, write_json
+from pipeline.errors import ParamsError
+from pipeline.io.atomic import atomic_dir, write_json
 from pipeline.io.cameras import (
     known_cameras_for_frames,
     read_known_cameras,
@@ -32,6 +30,7 @@ from pipeline.io.cameras import (
     write_colmap_model,
     write_transforms_json,
 )
+from pipeline.io.stage_inputs import frame_image_size, read_frames
 from pipeline.params import load_params
 from pipeline.sfm import check_registration, registration_ratio, run_sfm
 from stages._common import run_stage, split_paths, stage_parser
@@ -39,28 +38,6 @@ from stages._common import run_stage, split_paths, stage_parser
 STAGE = "sfm"
 DEFAULT_WORK = Path("data/work/sfm")
 log = logging.getLogger(__name__)
-
-
-def read_frames(frames_dir: Path) -> tuple[dict, list[dict]]:
-    """The frames stage's manifest and its kept frames (video order)."""
-    path = Path(frames_dir) / "manifest.json"
-    if not path.exists():
-        raise InputError(f"{path} not found: run the frames stage first")
-    manifest = read_json(path)
-    kept = [f for f in manifest.get("frames", []) if f.get("kept", True)]
-    missing = [f["name"] for f in kept if not (Path(frames_dir) / "images" / f["name"]).exists()]
-    if missing:
-        raise InputError(f"{frames_dir}/images lacks {len(missing)} kept frames: {missing[:5]}")
-    if not kept:
-        raise InputError(f"{path}: no kept frames")
-    return manifest, kept
-
-
-def frame_image_size(path: Path) -> tuple[int, int]:
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise InputError(f"{path}: not a readable image")
-    return image.shape[1], image.shape[0]
 
 
 def known_cameras(cameras_path: Path, frames_dir: Path, manifest: dict, kept: list[dict]):

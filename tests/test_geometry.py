@@ -83,6 +83,7 @@ def test_transforms_json_is_opengl_camera_to_world(rng):
     cams = _cameras(rng)
     tj = cams.to_transforms_json("images/")
     assert tj["camera_model"] == "OPENCV" and tj["fl_y"] == 510 and tj["k1"] == 0.01
+    assert tj["cx"] == 320.5  # nerfstudio / instant-ngp: pixel centres at +0.5
     c2w = np.array(tj["frames"][0]["transform_matrix"])
     np.testing.assert_allclose(c2w @ GL_FROM_CV, cams.world_from_cam[0], atol=1e-12)
     # OpenGL cameras look down -z: the camera's -z axis points at the origin target

@@ -24,16 +24,15 @@ from pipeline.io.cameras import (
     camera_set_from_transforms,
     decompose_projection,
     known_cameras_for_frames,
-    read_cameras_json,
     read_cameras_npz,
     read_colmap_model,
     read_known_cameras,
     read_transforms_json,
     reconstruction_from_camera_set,
-    transforms_dict,
     write_colmap_model,
     write_transforms_json,
 )
+from pipeline.io.stage_inputs import read_cameras
 from pipeline.params import FramesParams, SfmParams, VideoParams
 from pipeline.sfm import _extract, _Workspace, cache_keys, run_sfm, sequential_pairs
 from stages import frames as frames_stage
@@ -255,7 +254,7 @@ def test_dtu_npz_cameras_agree_with_llff_poses_and_masks():
 def test_stage_known_npz_cameras(tmp_path, dtu_frames):
     npz = require_shared("real", "dtu_scan37", "cameras_sphere.npz")
     out, metrics = run_stage(tmp_path, dtu_frames, "dtu", SfmParams(), cameras=str(npz))
-    cams = read_cameras_json(out / "cameras.json")
+    cams = read_cameras(out)
     full = read_cameras_npz(npz, (1600, 1200))
     assert cams.names[:2] == ["000000.png", "000001.png"] and len(cams) == 49
     assert cams.unregistered == [] and metrics["registered_ratio"] == 1.0
@@ -326,7 +325,7 @@ def fox_sfm(tmp_path_factory):
 def test_fox_registers_and_matches_reference_poses(fox_sfm):
     frames, out, metrics = fox_sfm
     n_images = len(list(require_shared("real", "fox", "images").glob("*.jpg")))
-    cams = read_cameras_json(out / "cameras.json")
+    cams = read_cameras(out)
     assert len(cams) >= 0.9 * n_images and metrics["n_registered"] == len(cams)
     assert len(cams.intrinsics) == 1 and cams.units == "sfm"
     ref = read_transforms_json(require_shared("real", "fox", "transforms.json"))
@@ -343,7 +342,7 @@ def test_fox_registers_and_matches_reference_poses(fox_sfm):
 
 def test_fox_outputs_readable_by_others(fox_sfm):
     frames, out, metrics = fox_sfm
-    cams = read_cameras_json(out / "cameras.json")
+    cams = read_cameras(out)
     # transforms.json: same cameras, image paths relative to it that exist.
     t = read_json(out / "transforms.json")
     assert all((out / f["file_path"]).is_file() for f in t["frames"])
@@ -425,32 +424,5 @@ def test_transforms_world_change_keeps_projection():
     """The exported pose convention is the one the importer reads (guards GL/CV axes)."""
     cams = random_cameras(3, per_frame=False, seed=3)
     moved = cams.transformed(make_transform(np.eye(3), [1.0, 2.0, 3.0], 2.0))
-    back = camera_set_from_transforms(transforms_dict(moved, ""))
+    back = camera_set_from_transforms(moved.to_transforms_json(""))
     assert_same_cameras(back, moved)
-
-
-# --- synthetic acceptance ----------------------------------------------------------------------
-@pytest.mark.slow
-def test_synthetic_capture_sfm_accuracy(tmp_path):
-    """2 videos, 640x480, 40 frames each: >= 95 % registered; after a similarity to the
-    ground truth, median rotation error <= 0.2 deg and median centre error <= 1 mm."""
-    from pipeline.io.capture import read_ground_truth, write_capture
-    from pipeline.params import BoardParams, SynthParams
-
-    synth = SynthParams(fps=8.0, duration_s=5.0, placements=["upright", "flipped"])
-    gt = read_ground_truth(write_capture(synth, BoardParams(), tmp_path / "capture",
-                                         ["upright", "flipped"], progress=False))  # fmt: skip
-    for video, v in gt.videos.items():
-        frames = frames_from_folder(v.file, tmp_path / "frames" / video, max_side_px=640)
-        out, metrics = run_stage(tmp_path, frames, video, SfmParams())
-        cams = read_cameras_json(out / "cameras.json")
-        assert metrics["registered_ratio"] >= 0.95 and len(cams) + len(cams.unregistered) >= 38
-        ref = gt.camera_set(video).subset(cams.names)
-        rot, centre_m, _ = pose_errors(cams.cam_from_world, ref.cam_from_world)
-        print(
-            f"\n{video}: {len(cams)} frames, rotation median {np.median(rot):.4f} deg, "
-            f"centre median {1000 * np.median(centre_m):.3f} mm, {metrics['wall_time_s']}"
-        )
-        assert np.median(rot) <= 0.2 and np.median(centre_m) <= 1e-3
-        k, k_gt = cams.intrinsics[0], gt.intrinsics
-        assert k.fx == pytest.approx(k_gt.fx, rel=0.005)

@@ -191,27 +191,9 @@ def write_cameras_json(path: str | Path, cams: CameraSet) -> None:
     write_json(path, cams.to_dict())
 
 
-def read_cameras_json(path: str | Path) -> CameraSet:
-    try:
-        return CameraSet.from_dict(read_json(path))
-    except FileNotFoundError:
-        raise InputError(f"{path} not found: run the sfm stage first") from None
-
-
 # --- transforms.json (nerfstudio / instant-ngp) ------------------------------------------------
-def _shift_principal_point(cams: CameraSet, offset: float) -> CameraSet:
-    ks = [replace(k, cx=k.cx + offset, cy=k.cy + offset) for k in cams.intrinsics]
-    return replace(cams, intrinsics=ks)
-
-
-def transforms_dict(cams: CameraSet, image_prefix: str) -> dict:
-    """transforms.json content; nerfstudio and instant-ngp put pixel centres at +0.5
-    like COLMAP, so the principal point moves by half a pixel from ours."""
-    return _shift_principal_point(cams, COLMAP_PIXEL_OFFSET).to_transforms_json(image_prefix)
-
-
 def write_transforms_json(path: str | Path, cams: CameraSet, image_prefix: str) -> None:
-    write_json(path, transforms_dict(cams, image_prefix))
+    write_json(path, cams.to_transforms_json(image_prefix))
 
 
 def _intrinsics_from_fields(d: Mapping, image_size: tuple[int, int] | None, where: str):
