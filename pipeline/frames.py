@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from pipeline.errors import InputError
 from pipeline.params import FramesParams
 
 
@@ -59,10 +60,17 @@ def best_per_interval(
     """
     best: Candidate | None = None
     current = None
-    factor = None
+    factor, shape = None, None
     for index, time_s, name, image in frames:
         if factor is None:
+            shape = image.shape
             factor = resize_factor(image.shape[1], image.shape[0], max_side_px)
+        elif image.shape != shape:
+            # one camera per video: a folder mixing image sizes is not one capture
+            raise InputError(
+                f"frame {name or index} is {image.shape[1]}x{image.shape[0]} px, the first "
+                f"was {shape[1]}x{shape[0]}: one capture must have one image size"
+            )
         small = resize(image, factor)
         cand = Candidate(index, time_s, name, sharpness(small), small, factor)
         interval = index if fps is None else math.floor(time_s * fps + 1e-6)

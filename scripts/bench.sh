@@ -4,5 +4,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export PATH="$PWD/.venv/bin:$PATH"
-python -m pytest -m slow "$@"
+python -m pytest -m slow "$@" || [ $? -eq 5 ]  # 5: no slow test selected
 for b in benchmarks/bench_*.py; do python "$b"; done

@@ -109,6 +109,15 @@ def test_image_folder_keeps_names(tmp_path):
     assert [f["source_name"] for f in man["frames"]][0] == "shot_00.jpg"
 
 
+def test_image_folder_mixed_sizes_is_error(tmp_path):
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for i, f in enumerate(_frames(10, set())):
+        cv2.imwrite(str(folder / f"shot_{i:02d}.png"), f if i != 6 else f[:200])
+    with pytest.raises(InputError, match="shot_06.png is 320x200"):
+        _run(tmp_path, folder, fps=None, min_frames=4)
+
+
 @pytest.mark.parametrize("content", [b"", b"this is not a video" * 100])
 def test_corrupt_or_empty_video_is_clear_error(tmp_path, content):
     bad = tmp_path / "bad.mp4"
