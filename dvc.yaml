@@ -63,6 +63,7 @@ stages:
         - data/sfm/${key}
         - stages/marker.py
         - pipeline/marker.py
+        - pipeline/triangulation.py
         - pipeline/board.py
         - pipeline/cameras.py
         - pipeline/geometry.py

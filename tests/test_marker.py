@@ -36,13 +36,9 @@ from pipeline.geometry import (
     transform_points,
 )
 from pipeline.io.atomic import dumps_json, write_json
-from pipeline.marker import (
-    Observations,
-    build_observations,
-    estimate_marker,
-    triangulate,
-)
+from pipeline.marker import estimate_marker
 from pipeline.params import BoardParams, MarkerParams
+from pipeline.triangulation import Observations, build_observations, triangulate
 from stages import marker as stage
 from tests._shared import REPO, require_shared
 
