@@ -87,12 +87,18 @@ def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def cache_keys(names: Sequence[str], file_sizes: Sequence[int], params: SfmParams) -> dict:
+def file_digests(image_dir: Path, names: Sequence[str]) -> list[str]:
+    """Content hashes of the frame files: a re-taken video with the same frame names
+    and even the same file sizes must not reuse stale features."""
+    return [hashlib.sha1((Path(image_dir) / n).read_bytes()).hexdigest() for n in names]
+
+
+def cache_keys(names: Sequence[str], digests: Sequence[str], params: SfmParams) -> dict:
     """Keys of the cached database: features depend on the frames and feature params,
     matches additionally on the matching params."""
     features = _digest(
         {
-            "frames": [[n, s] for n, s in zip(names, file_sizes, strict=True)],
+            "frames": [[n, d] for n, d in zip(names, digests, strict=True)],
             "max_num_features": params.max_num_features,
             "max_image_size_px": params.max_image_size_px,
             "first_octave": SIFT_FIRST_OCTAVE,
@@ -342,8 +348,7 @@ def run_sfm(
     timings: dict[str, dict[str, float]] = {"wall": {}, "cpu": {}}
     c_start = time.process_time()
     ws = _Workspace(work_dir)
-    sizes = [(Path(image_dir) / n).stat().st_size for n in names]
-    keys = cache_keys(names, sizes, params)
+    keys = cache_keys(names, file_digests(image_dir, names), params)
     pycolmap.set_random_seed(params.seed)
     with _colmap_quiet():
         state = ws.prepare(keys)

@@ -34,7 +34,14 @@ from pipeline.io.cameras import (
 )
 from pipeline.io.stage_inputs import read_cameras
 from pipeline.params import FramesParams, SfmParams, VideoParams
-from pipeline.sfm import _extract, _Workspace, cache_keys, run_sfm, sequential_pairs
+from pipeline.sfm import (
+    _extract,
+    _Workspace,
+    cache_keys,
+    file_digests,
+    run_sfm,
+    sequential_pairs,
+)
 from stages import frames as frames_stage
 from stages import sfm as sfm_stage
 from tests._shared import require_shared
@@ -111,12 +118,12 @@ def test_sequential_pairs_window_and_loop_closure():
 
 
 def test_cache_keys_separate_features_from_matching():
-    names, sizes = ["a.png", "b.png"], [100, 200]
+    names, sizes = ["a.png", "b.png"], ["d1", "d2"]
     base = cache_keys(names, sizes, SfmParams())
     assert cache_keys(names, sizes, SfmParams()) == base
     other_match = cache_keys(names, sizes, SfmParams(overlap=3))
     assert other_match["features"] == base["features"] and other_match["matches"] != base["matches"]
-    other_frames = cache_keys(names, [100, 201], SfmParams())
+    other_frames = cache_keys(names, ["d1", "d3"], SfmParams())
     assert other_frames["features"] != base["features"]
     assert other_frames["matches"] != base["matches"]
 
@@ -385,8 +392,7 @@ def test_too_few_registered_lists_frames_then_resumes(tmp_path, mixed_frames):
     # A run killed during feature extraction: 5 frames in the database, not marked done.
     params = SfmParams(max_num_features=2048)
     killed = _Workspace(work)
-    sizes = [(mixed_frames / "images" / n).stat().st_size for n in names]
-    killed.prepare(cache_keys(names, sizes, params))
+    killed.prepare(cache_keys(names, file_digests(mixed_frames / "images", names), params))
     _extract(killed, mixed_frames / "images", names[:5], params)
     # 10/13 = 77 % < 80 %: global, then the incremental fallback, then an error naming frames.
     with pytest.raises(ReconstructionError) as err:
