@@ -13,6 +13,10 @@ import numpy as np
 
 from pipeline.geometry import camera_centers, decompose_similarity
 
+# COLMAP, nerfstudio and instant-ngp put the centre of pixel (0, 0) at (0.5, 0.5);
+# our Intrinsics use OpenCV's convention (pixel centres at integers).
+PIXEL_CENTRE_OFFSET = 0.5
+
 # OpenGL (x right, y up, z backward) <-> OpenCV camera axes.
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -167,7 +171,8 @@ class CameraSet:
 
         def intr_fields(ki: Intrinsics) -> dict:
             return {
-                "fl_x": ki.fx, "fl_y": ki.fy, "cx": ki.cx + 0.5, "cy": ki.cy + 0.5,
+                "fl_x": ki.fx, "fl_y": ki.fy,
+                "cx": ki.cx + PIXEL_CENTRE_OFFSET, "cy": ki.cy + PIXEL_CENTRE_OFFSET,
                 "w": ki.width, "h": ki.height,
                 "k1": ki.k1, "k2": ki.k2, "p1": ki.p1, "p2": ki.p2, "k3": ki.k3,
             }  # fmt: skip

@@ -26,7 +26,7 @@ from pipeline.board import (
     resolve_symmetric,
     spans_plane,
 )
-from pipeline.cameras import CameraSet
+from pipeline.cameras import CameraSet, Intrinsics
 from pipeline.errors import ReconstructionError
 from pipeline.geometry import (
     camera_centers,
@@ -181,6 +181,28 @@ class PaperScale:
     ratios: np.ndarray  # [F used]
 
 
+def pnp_centres(
+    obs: Observations,
+    detections: dict[str, BoardDetection],
+    board: BoardParams,
+    intrinsics: list[Intrinsics],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Metric camera centres by PnP in the frames whose corners fix a pose (enough of
+    them, not on one line): (frame indices into obs.frames [M], centres_world [M, 3])."""
+    frames, centres = [], []
+    for f, name in enumerate(obs.frames):
+        det = detections[name]
+        if len(det) < MIN_CORNERS_FIT or not spans_plane(board, det.ids):
+            continue
+        try:
+            cam_from_world, _ = board_pose(det, board, intrinsics[f])
+        except (ReconstructionError, cv2.error):
+            continue
+        frames.append(f)
+        centres.append(camera_centers(cam_from_world[None])[0])
+    return np.array(frames, int), np.array(centres).reshape(-1, 3)
+
+
 def paper_scale(
     obs: Observations,
     detections: dict[str, BoardDetection],
@@ -188,26 +210,16 @@ def paper_scale(
     point_world: np.ndarray,
     point_sfm: np.ndarray,
 ) -> PaperScale | None:
-    """S = |P| / |P_sfm| per frame (camera-to-board-point distance, metric by PnP over
-    SfM), averaged over frames. ``point_*``: the same board point in both frames.
-    Frames whose corners cannot fix a pose (too few, on one line) are left out."""
-    ratios = []
-    centres = camera_centers(obs.cam_from_sfm)
-    for f, name in enumerate(obs.frames):
-        det = detections[name]
-        if len(det) < MIN_CORNERS_FIT or not spans_plane(board, det.ids):
-            continue
-        try:
-            cam_from_world, _ = board_pose(det, board, obs.intrinsics[f])
-        except (ReconstructionError, cv2.error):
-            continue
-        c_world = camera_centers(cam_from_world[None])[0]
-        ratios.append(
-            np.linalg.norm(c_world - point_world) / np.linalg.norm(centres[f] - point_sfm)
-        )
-    if not ratios:
+    """S = |P| / |P_sfm| per frame (camera-to-board-point distance, metric by PnP with
+    the SfM intrinsics, over SfM), averaged over frames. ``point_*``: the same board
+    point in both frames."""
+    frames, c_world = pnp_centres(obs, detections, board, obs.intrinsics)
+    if not len(frames):
         return None
-    ratios = np.array(ratios)
+    c_sfm = camera_centers(obs.cam_from_sfm)[frames]
+    ratios = np.linalg.norm(c_world - point_world, axis=1) / np.linalg.norm(
+        c_sfm - point_sfm, axis=1
+    )
     std = float(ratios.std(ddof=1)) if len(ratios) > 1 else 0.0
     return PaperScale(float(ratios.mean()), std, ratios)
 
@@ -223,24 +235,13 @@ def centres_scale(
     similarity of the scene (a slightly wrong focal length or distortion bends
     its depth scale), which resampling frames cannot see.
     """
-    dets = [detections[n] for n in obs.frames]
-    k_board = calibrate_from_board(dets, board, obs.intrinsics[0])
+    k_board = calibrate_from_board([detections[n] for n in obs.frames], board, obs.intrinsics[0])
     if k_board is None:
         return None
-    c_sfm, c_metric = [], []
-    centres = camera_centers(obs.cam_from_sfm)
-    for f, det in enumerate(dets):
-        if len(det) < MIN_CORNERS_FIT or not spans_plane(board, det.ids):
-            continue
-        try:
-            cam_from_world, _ = board_pose(det, board, k_board)
-        except (ReconstructionError, cv2.error):
-            continue
-        c_sfm.append(centres[f])
-        c_metric.append(camera_centers(cam_from_world[None])[0])
-    if len(c_sfm) < 3:
+    frames, c_world = pnp_centres(obs, detections, board, [k_board] * len(obs.frames))
+    if len(frames) < 3:
         return None
-    return similarity_scale(umeyama(np.array(c_sfm), np.array(c_metric)))
+    return similarity_scale(umeyama(camera_centers(obs.cam_from_sfm)[frames], c_world))
 
 
 # --- the result ----------------------------------------------------------------------

@@ -19,18 +19,13 @@ import cv2
 import numpy as np
 import pycolmap
 
-from pipeline.cameras import GL_FROM_CV, CameraSet, Intrinsics
+from pipeline.cameras import GL_FROM_CV, PIXEL_CENTRE_OFFSET, CameraSet, Intrinsics
 from pipeline.errors import InputError, ReconstructionError
 from pipeline.io.atomic import read_json, write_json
 
 log = logging.getLogger(__name__)
 
 TRANSFORMS_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE")
-
-# COLMAP puts the centre of pixel (0, 0) at (0.5, 0.5); our Intrinsics use the
-# OpenCV convention (pixel centres at integer coordinates): cx_ours = cx_colmap - 0.5.
-COLMAP_PIXEL_OFFSET = 0.5
-
 
 # --- pycolmap <-> our cameras (pure) --------------------------------------------------------
 def intrinsics_from_colmap(camera: pycolmap.Camera) -> Intrinsics:
@@ -58,8 +53,8 @@ def intrinsics_from_colmap(camera: pycolmap.Camera) -> Intrinsics:
         height=int(camera.height),
         fx=float(fx),
         fy=float(fy),
-        cx=float(cx) - COLMAP_PIXEL_OFFSET,
-        cy=float(cy) - COLMAP_PIXEL_OFFSET,
+        cx=float(cx) - PIXEL_CENTRE_OFFSET,
+        cy=float(cy) - PIXEL_CENTRE_OFFSET,
         **{k: float(v) for k, v in zip(("k1", "k2", "p1", "p2", "k3"), dist, strict=True)},
     )
 
@@ -68,7 +63,7 @@ def colmap_camera(k: Intrinsics, camera_id: int) -> pycolmap.Camera:
     """A COLMAP camera (OPENCV, or FULL_OPENCV when k3 != 0) for our intrinsics."""
     model = "FULL_OPENCV" if k.k3 != 0 else "OPENCV"
     cam = pycolmap.Camera.create_from_model_name(camera_id, model, k.fx, k.width, k.height)
-    params = [k.fx, k.fy, k.cx + COLMAP_PIXEL_OFFSET, k.cy + COLMAP_PIXEL_OFFSET]
+    params = [k.fx, k.fy, k.cx + PIXEL_CENTRE_OFFSET, k.cy + PIXEL_CENTRE_OFFSET]
     params += [k.k1, k.k2, k.p1, k.p2] + ([k.k3, 0.0, 0.0, 0.0] if model == "FULL_OPENCV" else [])
     cam.params = params
     return cam
@@ -217,8 +212,8 @@ def _intrinsics_from_fields(d: Mapping, image_size: tuple[int, int] | None, wher
         height=h,
         fx=float(fx),
         fy=float(fy),
-        cx=float(d.get("cx", w / 2)) - COLMAP_PIXEL_OFFSET,
-        cy=float(d.get("cy", h / 2)) - COLMAP_PIXEL_OFFSET,
+        cx=float(d.get("cx", w / 2)) - PIXEL_CENTRE_OFFSET,
+        cy=float(d.get("cy", h / 2)) - PIXEL_CENTRE_OFFSET,
         **{k: float(d.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3")},
     )
 
