@@ -9,9 +9,11 @@ videos:
   upright:
     path: data/capture/upright.mp4
     cameras: null
+    mask_box: null   # mask.method box: {frame: frame_000010.png, box_px: [x0, y0, x1, y1]}
   flipped:
     path: data/capture/flipped.mp4
     cameras: null
+    mask_box: null   # mask.method box: {frame: frame_000010.png, box_px: [x0, y0, x1, y1]}
 
 frames:
   fps: 8.0            # sampling rate (null keeps every frame)
@@ -51,6 +53,71 @@ marker:
   outlier_mad: 4.0
   systematic_rel_sigma: 2.0e-4   # added to the measured scale sigma (see params.py)
   seed: 0
+
+# Object masks per frame (pipeline/mask). geometric: from the SfM points standing on the
+# table (needs the board); box: from videos.<id>.mask_box (`neuralmeshing select-box <id>`);
+# sam2: SAM2's video predictor (optional package + checkpoint) prompted by that box, or by
+# the geometric method's best frame.
+mask:
+  method: geometric
+  min_height_m: 0.004      # SfM points this far above the table count as the object's
+  max_radius_m: 0.35       # ... within this distance of the point the cameras look at
+  max_point_error_px: 2.0
+  min_track_length: 3
+  cluster_eps_m: 0.03      # DBSCAN neighbour distance of the object's points
+  cluster_min_points: 3
+  search_margin_m: 0.06    # the object may reach this far past its SfM points (few, textured)
+  margin_m: 0.01           # without the table cue: convex hull of the points grown by this
+  voxels: 160              # hull grid: at most this many voxels along its long side
+  band_px: 10              # GrabCut decides within this band outside the projected region
+  fg_erode_px: 4           # sure object: the strict hull's silhouette eroded by this
+  grabcut_iters: 4
+  hull_iterations: 1       # carve -> reproject -> GrabCut rounds after the first
+  hull_miss_frac: 0.1      # share of the views a hull voxel may fall outside of
+  plane_cue: true          # table pixels by plane parallax (board frame only)
+  plane_diff_max: 5.0      # table: colours warped through the plane differ less (grey levels)
+  plane_texture_min: 4.0   # ... where the local grey std is above this
+  consistency_min: 0.9     # mask vs hull agreement: below it redo, then flag the frame
+  out_of_view_border_frac: 0.05  # mask covering more of the image border: out of view (1: keep)
+  collapse_ratio: 0.5      # area below this x the neighbouring frames': flagged
+  min_area_frac: 0.0005    # smaller masks count as empty
+  sam2_checkpoint: null    # e.g. checkpoints/sam2.1_hiera_small.pt (not shipped)
+  sam2_config: configs/sam2.1/sam2.1_hiera_s.yaml
+  sam2_device: auto
+  sheet_tile_px: 160       # contact sheet tile width
+  sheet_max_tiles: 24
+  n_jobs: 2                # frames segmented in parallel (threads)
+
+# Neural SDF field per video (pipeline/field). A preset plus optional overrides:
+# any key of pipeline/field/config.py::FieldConfig (steps, n_levels, log2_table_size,
+# samples_per_step, march_steps, occupancy_resolution, lr, eikonal_weight, compile, ...)
+# may be added here; an absent key takes the preset's value.
+field:
+  preset: quick       # quick (tests, previews; the per-video default) | default (CPU, ~15 min) | gpu
+  device: auto        # auto | cpu | cuda
+  seed: 0
+
+# The object's region for the field (pipeline/field/bounds.py): visual hull of the
+# usable masks -> unit sphere + initial occupancy grid.
+bounds:
+  max_object_m: 0.4     # board frame: search box half size around the cameras' look-at point
+  search_scale: 0.6     # no board: half size as a fraction of the camera distance
+  table_margin_m: 0.005 # board frame: search down to z = -this
+  coarse_resolution: 64 # voxels along the search box's long side
+  hull_resolution: 128  # voxels along the hull box's long side
+  max_misses: 1         # views a hull voxel may fall outside its mask
+  min_view_fraction: 0.8  # share of the views that must see a hull voxel
+  dilate_px: 2          # masks dilated before carving (conservative)
+  margin: 0.1           # sphere radius = (1 + margin) x hull half diagonal
+  max_views: 60         # carve with at most this many views
+
+# Per-video partial mesh from the field (own section: the final mesh's `mesh.*`
+# must not re-extract these).
+partial_mesh:
+  resolution: 192          # marching-cubes samples along the longest side of the region
+  color: opposite_normal   # opposite_normal (paper) | fixed_dir (NeuS2-style baseline)
+  fixed_dir: [0.0, 0.0, -1.0]  # world view direction for color: fixed_dir
+  device: auto
 
 # `neuralmeshing synth` (not a DVC stage): how data/capture was generated.
 synth:

@@ -3,6 +3,7 @@
     neuralmeshing synth --out data/capture [-S synth.object=procedural:can ...]
     neuralmeshing demo                 # make the demo capture if missing, then dvc repro
     neuralmeshing check-params         # validate params.yaml
+    neuralmeshing select-box VIDEO     # draw the object's box in a frame (mask method box)
 """
 
 from __future__ import annotations
@@ -67,6 +68,32 @@ def cmd_check_params(args: argparse.Namespace) -> None:
     print(f"{args.params}: ok")
 
 
+def cmd_select_box(args: argparse.Namespace) -> None:
+    from pipeline.io import mask_box  # OpenCV GUI checks only when used
+
+    raw = _load_raw(args.params)
+    videos = parse_params(raw, "videos", source=str(args.params))["videos"]
+    if args.video not in videos:
+        raise NeuralMeshingError(f"video {args.video!r} is not in {args.params} "
+                                 f"(videos: {', '.join(videos)})")  # fmt: skip
+    frames_dir = args.frames_dir or Path("data/frames") / args.video
+    frame, image = mask_box.pick_frame(frames_dir, args.frame)
+    if args.box:
+        box = tuple(int(v) for v in args.box.split(","))
+        if len(box) != 4:
+            raise NeuralMeshingError(f"--box expects X0,Y0,X1,Y1, got {args.box!r}")
+    elif (why := mask_box.gui_problem()) is not None:
+        print(mask_box.manual_instructions(args.video, frame, image, why), file=sys.stderr)
+        raise SystemExit(1)
+    else:
+        box = mask_box.select_in_window(image, f"select-box {args.video} ({frame}): drag, Enter")
+        if box is None:
+            raise NeuralMeshingError("no box drawn (cancelled): params.yaml unchanged")
+    mask_box.write_mask_box(args.params, args.video, frame, box)
+    print(f"{args.params}: videos.{args.video}.mask_box = {{frame: {frame}, box_px: "
+          f"{list(box)}}} (use it with mask.method: box or sam2)")  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="neuralmeshing", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -82,6 +109,12 @@ def main(argv: list[str] | None = None) -> int:
     d.set_defaults(fn=cmd_demo)
     c = sub.add_parser("check-params", help="validate params.yaml")
     c.set_defaults(fn=cmd_check_params)
+    b = sub.add_parser("select-box", help="draw the object's box in a frame (mask method box)")
+    b.add_argument("video", help="video id in params.yaml")
+    b.add_argument("--frame", default=None, help="frame file name (default: the middle one)")
+    b.add_argument("--frames-dir", type=Path, default=None, help="default data/frames/VIDEO")
+    b.add_argument("--box", default=None, metavar="X0,Y0,X1,Y1", help="set it without a window")
+    b.set_defaults(fn=cmd_select_box)
     args = ap.parse_args(argv)
     try:
         args.fn(args)

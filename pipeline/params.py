@@ -23,6 +23,21 @@ class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+class MaskBox(Section):
+    """The object's box in one frame (the paper's bounding-box prompt): mask method `box`."""
+
+    frame: str = Field(description="frame file name as in data/frames/<id>/images")
+    box_px: tuple[int, int, int, int] = Field(description="x0, y0, x1, y1 in that frame's pixels")
+
+    @field_validator("box_px")
+    @classmethod
+    def _ordered(cls, box: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+        x0, y0, x1, y1 = box
+        if x1 - x0 < 4 or y1 - y0 < 4 or x0 < 0 or y0 < 0:
+            raise ValueError("box_px must be [x0, y0, x1, y1] with x1 > x0 + 3, y1 > y0 + 3, >= 0")
+        return box
+
+
 class VideoParams(Section):
     """One capture: a video file (mp4/mov/avi) or a folder of images."""
 
@@ -30,6 +45,8 @@ class VideoParams(Section):
     # Known cameras instead of SfM: a transforms.json (nerfstudio / instant-ngp),
     # a COLMAP model folder, or an IDR/NeuS cameras_sphere.npz. None runs SfM.
     cameras: str | None = None
+    # Box prompt for the mask stage (`neuralmeshing select-box <id>` writes it).
+    mask_box: MaskBox | None = None
 
 
 class FramesParams(Section):
@@ -91,6 +108,153 @@ class MarkerParams(Section):
     seed: int = 0
 
 
+class MaskParams(Section):
+    """Stage `mask`: object masks per frame (pipeline/mask)."""
+
+    method: Literal["geometric", "box", "sam2"] = Field(
+        "geometric", description="geometric: from SfM points on the table; box: videos.<id>."
+        "mask_box; sam2: SAM2 video predictor prompted by the box (user's or geometric)"
+    )
+    # geometric: the object is the cluster of SfM points standing on the table
+    min_height_m: float = Field(0.004, ge=0, description="points this far above z = 0 count")
+    max_radius_m: float = Field(0.35, gt=0, description="ignore points farther from the centre")
+    max_point_error_px: float = Field(2.0, gt=0, description="drop SfM points above this error")
+    min_track_length: int = Field(3, ge=2)
+    cluster_eps_m: float = Field(0.03, gt=0, description="DBSCAN neighbour distance")
+    cluster_min_points: int = Field(3, ge=2)
+    search_margin_m: float = Field(
+        0.06, gt=0, description="the object may reach this far past its SfM points"
+    )
+    margin_m: float = Field(0.01, ge=0, description="no table cue: points' hull grown by this")
+    # refinement
+    voxels: int = Field(
+        160, ge=16, le=512, description="hull grid: at most this many voxels along its long "
+        "side (they are sized to ~1.5 px in the frames)"
+    )
+    band_px: int = Field(10, ge=1, description="uncertain band outside the projected region")
+    fg_erode_px: int = Field(4, ge=0, description="sure object: projection eroded by this much")
+    grabcut_iters: int = Field(4, ge=1)
+    hull_iterations: int = Field(1, ge=0, description="carve -> reproject -> GrabCut rounds")
+    hull_miss_frac: float = Field(0.1, ge=0, lt=0.5, description="views a voxel may fall out of")
+    plane_cue: bool = Field(True, description="table pixels by plane parallax (needs the board)")
+    plane_diff_max: float = Field(5.0, gt=0, description="table: warped colours differ less")
+    plane_texture_min: float = Field(4.0, ge=0, description="table: local grey std above this")
+    consistency_min: float = Field(0.9, gt=0, le=1, description="mask vs hull: redo, then flag")
+    # frames excluded later (usable: false)
+    out_of_view_border_frac: float = Field(
+        0.05, ge=0, le=1, description="mask covering more of the image border = out of view "
+        "(1 keeps cropped views, e.g. DTU)"
+    )
+    collapse_ratio: float = Field(0.5, gt=0, lt=1, description="area below this x neighbours'")
+    min_area_frac: float = Field(0.0005, ge=0, description="smaller masks count as empty")
+    # sam2
+    sam2_checkpoint: str | None = Field(None, description="e.g. checkpoints/sam2.1_hiera_small.pt")
+    sam2_config: str = "configs/sam2.1/sam2.1_hiera_s.yaml"
+    sam2_device: Literal["auto", "cpu", "cuda"] = "auto"
+    # output
+    sheet_tile_px: int = Field(160, ge=32, description="contact sheet: tile width")
+    sheet_max_tiles: int = Field(24, ge=1)
+    n_jobs: int = Field(2, ge=1, description="frames segmented in parallel (threads)")
+
+
+class FieldParams(Section):
+    """Neural SDF field (pipeline/field): a preset plus optional overrides.
+
+    Every override left at None takes the preset's value (pipeline/field/config.py
+    lists them); ``pipeline.field.config.resolve_preset`` applies them. Generic: used
+    for the per-video `field` section and again for the joint field.
+    """
+
+    preset: Literal["quick", "default", "gpu"] = Field(
+        "default", description="quick: tests/previews; default: CPU; gpu: NeuS2-like"
+    )
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    seed: int = 0
+    # training
+    steps: int | None = Field(None, ge=1)
+    lr: float | None = Field(None, gt=0)
+    lr_warmup_steps: int | None = Field(None, ge=0)
+    lr_min_ratio: float | None = Field(None, gt=0, le=1)
+    rgb_loss: Literal["l1", "huber"] | None = None
+    huber_delta: float | None = Field(None, gt=0)
+    eikonal_weight: float | None = Field(None, ge=0)
+    mask_weight: float | None = Field(None, ge=0)
+    # hash encoding
+    n_levels: int | None = Field(None, ge=1, le=32)
+    features_per_level: int | None = Field(None, ge=1, le=8)
+    log2_table_size: int | None = Field(None, ge=8, le=24)
+    base_resolution: int | None = Field(None, ge=2)
+    max_resolution: int | None = Field(None, ge=2)
+    start_levels: int | None = Field(None, ge=1)
+    level_every: int | None = Field(None, ge=0)
+    # SDF / colour MLPs
+    hidden_dim: int | None = Field(None, ge=8)
+    hidden_layers: int | None = Field(None, ge=1)
+    geo_feat_dim: int | None = Field(None, ge=1)
+    activation: Literal["softplus", "relu"] | None = None
+    init_radius: float | None = Field(None, gt=0, lt=1)
+    color_hidden_dim: int | None = Field(None, ge=8)
+    color_hidden_layers: int | None = Field(None, ge=1)
+    dir_encoding: Literal["sh", "raw"] | None = None
+    # rendering / sampling
+    march_steps: int | None = Field(None, ge=16)
+    samples_per_step: int | None = Field(None, ge=256)
+    max_rays_per_step: int | None = Field(None, ge=16)
+    fg_fraction: float | None = Field(None, ge=0, le=1)
+    init_variance: float | None = None
+    cos_anneal_steps: int | None = Field(None, ge=0)
+    occupancy_resolution: int | None = Field(None, ge=8, le=512)
+    occupancy_update_every: int | None = Field(None, ge=1)
+    occupancy_warmup_steps: int | None = Field(None, ge=0)
+    occupancy_band: float | None = Field(None, gt=0)
+    occupancy_dilate: int | None = Field(None, ge=0)
+    hull_init_steps: int | None = Field(None, ge=0)
+    explore_samples: int | None = Field(None, ge=0)
+    # execution
+    compile: bool | None = Field(None, description="torch.compile the field (never required)")
+    autocast: Literal["off", "bf16", "fp16"] | None = Field(None, description="CUDA only")
+    log_every: int | None = Field(None, ge=1)
+
+
+class BoundsParams(Section):
+    """The object's region for a neural field (pipeline/field/bounds.py): visual hull of the
+    masks -> the unit sphere (with margin) and the occupancy grid's initial state."""
+
+    max_object_m: float = Field(
+        0.4, gt=0, description="board frame: search this far around the cameras' look-at point"
+    )
+    search_scale: float = Field(
+        0.6, gt=0, description="no board (units unknown): search box half size / camera distance"
+    )
+    table_margin_m: float = Field(0.005, ge=0, description="board frame: search down to z = -this")
+    coarse_resolution: int = Field(64, ge=16, le=256, description="voxels, search box long side")
+    hull_resolution: int = Field(128, ge=16, le=512, description="voxels, hull box long side")
+    max_misses: int = Field(1, ge=0, description="views a hull voxel may fall outside the mask")
+    min_view_fraction: float = Field(
+        0.8, gt=0, le=1, description="share of the views that must see a hull voxel (the "
+        "frustum intersection: the object is in view in every usable frame)"
+    )
+    dilate_px: int = Field(2, ge=0, description="masks dilated by this much before carving")
+    margin: float = Field(0.1, ge=0, lt=1, description="sphere radius = (1 + margin) x hull half "
+                          "diagonal")  # fmt: skip
+    max_views: int = Field(60, ge=3, description="carve with at most this many views (evenly)")
+
+
+class PartialMeshParams(Section):
+    """Stage `partial_mesh`: marching cubes of a video's field (not `mesh.*`: sweeping the final
+    mesh's resolution must not re-extract the per-video meshes)."""
+
+    resolution: int = Field(192, ge=16, le=1024, description="samples along the longest side")
+    color: Literal["opposite_normal", "fixed_dir"] = Field(
+        "opposite_normal", description="view direction of the colour query: the paper's -normal, "
+        "or fixed_dir (NeuS2-style baseline)"
+    )
+    fixed_dir: tuple[float, float, float] = Field(
+        (0.0, 0.0, -1.0), description="world view direction for color: fixed_dir"
+    )
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+
+
 class SynthParams(Section):
     """`neuralmeshing synth`: the synthetic casual capture (not a DVC stage)."""
 
@@ -128,6 +292,10 @@ class PipelineParams(Section):
     frames: FramesParams = FramesParams()
     sfm: SfmParams = SfmParams()
     marker: MarkerParams = MarkerParams()
+    mask: MaskParams = MaskParams()
+    field: FieldParams = FieldParams()
+    bounds: BoundsParams = BoundsParams()
+    partial_mesh: PartialMeshParams = PartialMeshParams()
     synth: SynthParams = SynthParams()
 
     @field_validator("videos")

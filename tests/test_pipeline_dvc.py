@@ -1,7 +1,9 @@
 """End to end: `dvc repro` on the embedded demo capture, scored against its ground truth.
 
 One run (session scope, in a temporary copy of the project) serves every check:
-SfM accuracy, marker scale, the DVC graph's content hashing and bad input.
+SfM accuracy, marker scale, masks, per-video fields and partial meshes, the DVC
+graph's content hashing and bad input. The copy trains the fields with the
+`quick` preset (FIELD_OVERRIDES) to keep the default test run short.
 """
 
 from __future__ import annotations
@@ -21,11 +23,14 @@ from pipeline.cameras import CameraSet
 from pipeline.geometry import camera_centers, pose_errors, similarity_scale
 from pipeline.io.atomic import read_json
 from pipeline.io.capture import read_ground_truth
+from pipeline.io.masks import read_masks
 
 REPO = Path(__file__).resolve().parents[1]
 VIDEOS = ("upright", "flipped")
 COPY = ["pyproject.toml", "dvc.yaml", "params.yaml", "pipeline", "stages", "data/capture",
         ".dvc/config", ".dvcignore", ".gitignore"]  # fmt: skip
+FIELD_OVERRIDES = {"preset": "quick"}
+PER_VIDEO = ("frames", "sfm", "marker", "mask", "field", "partial_mesh")
 
 
 def _env() -> dict:
@@ -66,6 +71,9 @@ def project(tmp_path_factory) -> Path:
             shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
         else:
             shutil.copy2(src, dst)
+    params = yaml.safe_load((root / "params.yaml").read_text())
+    params["field"].update(FIELD_OVERRIDES)
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     _sh(root, "git", "init", "-q")
     _sh(root, "git", "add", "-A")
     _sh(root, "git", "commit", "-qm", "copy")
@@ -79,12 +87,14 @@ def repro(project) -> subprocess.CompletedProcess:
 
 def test_repro_runs_every_stage(project, repro):
     ran = _ran(repro)
-    assert ran == {f"{s}@{v}" for s in ("frames", "sfm", "marker") for v in VIDEOS}
+    assert ran == {f"{s}@{v}" for s in PER_VIDEO for v in VIDEOS}
     for v in VIDEOS:
         assert (project / f"data/sfm/{v}/cameras.json").exists()
         assert (project / f"data/sfm/{v}/transforms.json").exists()
         assert (project / f"data/sfm/{v}/colmap/images.bin").exists()
         assert (project / f"data/markers/{v}.json").exists()
+        assert (project / f"data/fields/{v}/model.pt").exists()
+        assert (project / f"data/plots/field/{v}.csv").exists()
 
 
 def _scored(project: Path, video: str):
@@ -153,9 +163,11 @@ def test_changing_one_video_reruns_only_its_branch(project, repro):
     os.replace(tmp, video)
     status = _dvc(project, "status").stdout
     assert "frames@upright" in status and "flipped" not in status
-    ran = _ran(_dvc(project, "repro"))
+    # Rerun the branch up to the masks (the fields would retrain: minutes).
+    ran = _ran(_dvc(project, "repro", "mask@upright"))
     assert "frames@upright" in ran and not any("flipped" in s for s in ran)
-    assert _dvc(project, "status").stdout.strip().endswith("up to date.")
+    left = _changed_stages(_dvc(project, "status").stdout)
+    assert left <= {"field@upright", "partial_mesh@upright"}, left
 
 
 def test_params_typo_fails_naming_key(project, repro):
@@ -172,3 +184,77 @@ def test_params_typo_fails_naming_key(project, repro):
         assert not (project / "data/sfm/flipped").exists()  # no partial output
     finally:
         params.write_text(original)
+
+
+# --- masks, fields, partial meshes ---------------------------------------------------------
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+@pytest.mark.parametrize("video", VIDEOS)
+def test_masks_match_ground_truth(project, repro, video):
+    gt = read_ground_truth(project / "data/capture/ground_truth.json").videos[video]
+    manifest = read_json(project / f"data/frames/{video}/manifest.json")
+    index = {f["name"]: f["source_index"] for f in manifest["frames"]}
+    mask_manifest, masks = read_masks(project / f"data/masks/{video}")
+    assert len(masks) >= 0.9 * len([f for f in manifest["frames"] if f["kept"]])
+    ious = [_iou(m, gt.mask(index[name])) for name, m in masks.items()]
+    assert np.mean(ious) >= 0.95 and min(ious) >= 0.85, ious
+    assert (project / f"data/masks/{video}/contact_sheet.jpg").exists()
+
+
+@pytest.mark.parametrize("video", VIDEOS)
+def test_partial_mesh_in_board_frame(project, repro, video):
+    import open3d as o3d
+
+    mesh = o3d.io.read_triangle_mesh(str(project / f"data/partial/{video}.ply"))
+    assert len(mesh.triangles) > 1000 and mesh.has_vertex_colors()
+    gt = read_ground_truth(project / "data/capture/ground_truth.json")
+    truth = gt.object_mesh(video)
+    lo, hi = truth.vertices.min(0), truth.vertices.max(0)
+    got = np.asarray(mesh.vertices)
+    # The visible part of the object, in metres in the board frame: inside the true
+    # box (a few mm of slack for a quick field) and spanning most of it.
+    assert np.all(got.min(0) > lo - 4e-3) and np.all(got.max(0) < hi + 4e-3)
+    assert np.all((got.max(0) - got.min(0)) > 0.8 * (hi - lo))
+
+
+def _status(project: Path) -> str:
+    return _dvc(project, "status").stdout
+
+
+def _with_params(project: Path, edit) -> set[str]:
+    """Stages that editing params.yaml with ``edit(raw)`` makes stale (beyond those
+    already stale before: earlier tests change inputs); the file is restored."""
+    before = _changed_stages(_status(project))
+    params = project / "params.yaml"
+    original = params.read_text()
+    raw = yaml.safe_load(original)
+    edit(raw)
+    params.write_text(yaml.safe_dump(raw))
+    try:
+        return _changed_stages(_status(project)) - before
+    finally:
+        params.write_text(original)
+
+
+def _changed_stages(status: str) -> set[str]:
+    return {line.rstrip(":").strip() for line in status.splitlines()
+            if line and not line.startswith("\t") and line.rstrip().endswith(":")}  # fmt: skip
+
+
+def test_mask_params_rerun_only_masks_and_after(project, repro):
+    def edit(raw):
+        raw["mask"]["grabcut_iters"] += 1
+
+    changed = _with_params(project, edit)
+    assert {f"mask@{v}" for v in VIDEOS} <= changed
+    assert not any(s.split("@")[0] in ("frames", "sfm", "marker") for s in changed), changed
+
+
+def test_partial_mesh_resolution_reextracts_only(project, repro):
+    def edit(raw):
+        raw["partial_mesh"]["resolution"] = 64
+
+    changed = _with_params(project, edit)
+    assert changed == {f"partial_mesh@{v}" for v in VIDEOS}, changed

@@ -1,0 +1,172 @@
+"""The object's region for a neural field: masks + cameras -> unit sphere + occupancy.
+
+1. Search box. Board-frame captures (metric, z up, table z = 0): the region above the
+   table around the point the cameras look at (least-squares convergence of their
+   optical axes), ``max_object_m`` to each side and up. Without a board (e.g. DTU with
+   its own cameras, units unknown): a cube around that point whose half size is
+   ``search_scale`` x the median camera distance. Either way the carve keeps only
+   voxels that ``min_view_fraction`` of the views see (the frustum intersection: a
+   usable frame has the object in view) and that at most ``max_misses`` put outside
+   their mask.
+2. Coarse visual hull of the masks in the search box (``pipeline.hull.carve``), its
+   largest component, then a finer hull over that component's box.
+3. ``unit_from_world`` = translate the hull box centre to the origin and scale its half
+   diagonal x (1 + margin) to 1 (no rotation), and the occupancy grid [R, R, R] over
+   the unit cube [-1, 1]^3 (cell i spans -1 + [i, i + 1] 2 / R): the cells no mask
+   contradicts (seen by any view; not only the frustum intersection, so parts of the
+   object that leave the frame stay possible), dilated by one cell.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from pipeline.cameras import Intrinsics
+from pipeline.errors import InputError, ReconstructionError
+from pipeline.geometry import camera_centers, make_transform
+from pipeline.hull import VoxelGrid, carve, hull_bounds, largest_component
+from pipeline.params import BoundsParams
+
+log = logging.getLogger(__name__)
+MIN_VIEWS = 3
+
+
+@dataclass
+class ObjectBounds:
+    unit_from_world: np.ndarray  # [4, 4] similarity: unit = (world - center) / radius
+    center: np.ndarray  # [3] world
+    radius: float  # world units
+    hull_lo: np.ndarray  # [3] world, visual hull box
+    hull_hi: np.ndarray  # [3]
+    occupancy: np.ndarray  # [R, R, R] bool over the unit cube [-1, 1]^3
+    search_lo: np.ndarray  # [3] the box that was searched
+    search_hi: np.ndarray  # [3]
+    n_views: int
+
+    def to_dict(self) -> dict:
+        return {
+            "unit_from_world": self.unit_from_world.tolist(),
+            "center": self.center.tolist(),
+            "radius": self.radius,
+            "hull_lo": self.hull_lo.tolist(),
+            "hull_hi": self.hull_hi.tolist(),
+            "search_lo": self.search_lo.tolist(),
+            "search_hi": self.search_hi.tolist(),
+            "occupancy_resolution": int(self.occupancy.shape[0]),
+            "occupancy_fraction": float(self.occupancy.mean()),
+            "n_views": self.n_views,
+        }
+
+
+def look_at_point(cam_from_world: np.ndarray) -> np.ndarray:
+    """The point [3] closest (least squares) to every camera's optical axis [V, 4, 4]."""
+    centers = camera_centers(cam_from_world)  # [V, 3]
+    axes = cam_from_world[:, 2, :3]  # [V, 3] camera z in world (rows of R)
+    proj = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]  # [V, 3, 3]
+    a = proj.sum(0)
+    b = np.einsum("vij,vj->i", proj, centers)
+    if np.linalg.cond(a) > 1e6:  # (near) parallel axes: no convergence point
+        depth = np.median(np.linalg.norm(centers - centers.mean(0), axis=1)) + 1.0
+        return centers.mean(0) + depth * axes.mean(0)
+    return np.linalg.solve(a, b)
+
+
+def search_box(
+    cam_from_world: np.ndarray, params: BoundsParams, board_frame: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """(lo [3], hi [3]) world box that holds the object (see module doc)."""
+    p = look_at_point(cam_from_world)
+    if board_frame:
+        m = params.max_object_m
+        lo = np.array([p[0] - m, p[1] - m, -params.table_margin_m])
+        hi = np.array([p[0] + m, p[1] + m, m])
+        return lo, hi
+    half = params.search_scale * float(
+        np.median(np.linalg.norm(camera_centers(cam_from_world) - p, axis=1))
+    )
+    return p - half, p + half
+
+
+def _even_subset(n: int, k: int) -> np.ndarray:
+    return np.arange(n) if n <= k else np.unique(np.linspace(0, n - 1, k).round().astype(int))
+
+
+def _hull(grid, masks, intrinsics, cfw, params: BoundsParams, frustums: bool = True) -> np.ndarray:
+    views = max(1, int(np.ceil(params.min_view_fraction * len(masks)))) if frustums else 1
+    occ = carve(grid, masks, intrinsics, cfw, max_misses=params.max_misses,
+                dilate_px=params.dilate_px, min_views=views)  # fmt: skip
+    return largest_component(occ)
+
+
+def object_bounds(
+    masks: Sequence[np.ndarray],
+    intrinsics: Sequence[Intrinsics],
+    cam_from_world: np.ndarray,
+    params: BoundsParams,
+    board_frame: bool,
+    occupancy_resolution: int = 64,
+) -> ObjectBounds:
+    """Unit sphere and occupancy grid of the object seen in ``masks`` (bool [H, W] each).
+
+    ``intrinsics``: one per view or one shared; ``cam_from_world`` [V, 4, 4] in the
+    output world (metres, board frame when ``board_frame``).
+    """
+    cfw = np.asarray(cam_from_world, float).reshape(-1, 4, 4)
+    if len(masks) < MIN_VIEWS:
+        raise InputError(f"{len(masks)} usable masks: the object's region needs at least "
+                         f"{MIN_VIEWS} views with masks")  # fmt: skip
+    if not any(np.any(m) for m in masks):
+        raise InputError("every mask is empty: no object to reconstruct")
+    sel = _even_subset(len(masks), params.max_views)
+    masks = [np.asarray(masks[i], bool) for i in sel]
+    intr = list(intrinsics) if len(intrinsics) == 1 else [intrinsics[i] for i in sel]
+    cfw = cfw[sel]
+
+    lo, hi = search_box(cfw, params, board_frame)
+    coarse = VoxelGrid.from_bounds(lo, hi, params.coarse_resolution)
+    occ = _hull(coarse, masks, intr, cfw, params)
+    if not occ.any():
+        raise ReconstructionError(
+            "the visual hull of the masks is empty in the search box: the masks do not "
+            "agree with the cameras (wrong cameras, or masks of another object), or the "
+            "object is outside the search box (bounds.max_object_m / bounds.search_scale)"
+        )
+    c_lo, c_hi = hull_bounds(occ, coarse)
+    _warn_at_border(occ, board_frame)
+    pad = 2 * coarse.voxel_m
+    f_lo, f_hi = np.maximum(c_lo - pad, lo), np.minimum(c_hi + pad, hi)
+    fine = VoxelGrid.from_bounds(f_lo, f_hi, params.hull_resolution)
+    occ_fine = _hull(fine, masks, intr, cfw, params)
+    if not occ_fine.any():  # a hull thinner than the fine voxels' centres: keep the coarse one
+        occ_fine, fine = occ, coarse
+    h_lo, h_hi = hull_bounds(occ_fine, fine)
+
+    center = (h_lo + h_hi) / 2
+    radius = (1 + params.margin) * float(np.linalg.norm(h_hi - h_lo)) / 2
+    unit_from_world = make_transform(np.eye(3), -center / radius, 1.0 / radius)
+    cells = VoxelGrid.from_bounds(center - radius, center + radius, occupancy_resolution)
+    # Occupancy: only what the masks contradict goes; parts of the object that leave the
+    # frame in many views (seen by fewer than min_view_fraction) stay possible.
+    unit_occ = _hull(cells, masks, intr, cfw, params, frustums=False)
+    unit_occ = ndimage.binary_dilation(unit_occ, np.ones((3, 3, 3), bool))
+    return ObjectBounds(unit_from_world, center, radius, h_lo, h_hi, unit_occ, lo, hi, len(masks))
+
+
+def _warn_at_border(occ: np.ndarray, board_frame: bool) -> None:
+    """Log when the coarse hull touches a side of the search box other than the table."""
+    faces = {"x-": occ[0], "x+": occ[-1], "y-": occ[:, 0], "y+": occ[:, -1],
+             "z+": occ[:, :, -1]}  # fmt: skip
+    if not board_frame:
+        faces["z-"] = occ[:, :, 0]
+    touching = [k for k, f in faces.items() if f.any()]
+    if touching:
+        log.warning(
+            "bounds: the visual hull reaches the search box (%s): the object may be "
+            "cut off; raise bounds.max_object_m / search_scale",
+            ", ".join(touching),
+        )

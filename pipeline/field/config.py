@@ -1,0 +1,100 @@
+"""Resolved neural-field settings: a preset with the user's overrides applied.
+
+``FieldParams`` (pipeline/params.py) holds a preset name plus optional overrides
+(None = the preset's value); ``resolve_preset`` turns it into a ``FieldConfig``
+whose every value is concrete. No torch import here: params.py may use it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import TYPE_CHECKING, Literal
+
+if TYPE_CHECKING:
+    from pipeline.params import FieldParams
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    # training
+    steps: int = 3000
+    lr: float = 1e-2
+    lr_warmup_steps: int = 200
+    lr_min_ratio: float = 0.1  # cosine decay to lr * lr_min_ratio at the last step
+    rgb_loss: Literal["l1", "huber"] = "l1"
+    huber_delta: float = 0.1
+    eikonal_weight: float = 0.1
+    mask_weight: float = 0.1
+    # hash encoding
+    n_levels: int = 12
+    features_per_level: int = 2
+    log2_table_size: int = 17
+    base_resolution: int = 16
+    max_resolution: int = 1024
+    start_levels: int = 4  # progressive levels: active at step 0 ...
+    level_every: int = 200  # ... one more every this many steps (0: all from the start)
+    # SDF MLP
+    hidden_dim: int = 64
+    hidden_layers: int = 1
+    geo_feat_dim: int = 15
+    activation: Literal["softplus", "relu"] = "softplus"
+    init_radius: float = 0.5  # geometric init: the SDF starts as this sphere
+    # colour MLP
+    color_hidden_dim: int = 64
+    color_hidden_layers: int = 2
+    dir_encoding: Literal["sh", "raw"] = "sh"
+    # rendering / sampling
+    march_steps: int = 256  # candidate samples across the unit sphere's diameter
+    samples_per_step: int = 2**15  # fixed sample bucket per step
+    max_rays_per_step: int = 8192
+    fg_fraction: float = 0.5  # share of rays drawn from mask pixels (rest: any pixel)
+    init_variance: float = 0.3  # NeuS: inv-sharpness s = exp(10 * variance)
+    cos_anneal_steps: int = 500
+    occupancy_resolution: int = 64
+    occupancy_update_every: int = 100
+    occupancy_warmup_steps: int = 300  # no SDF-based pruning before this step
+    occupancy_band: float = 1.5  # occupied: |sdf| < band * max(half cell diagonal, 3 / s)
+    occupancy_dilate: int = 1  # cells added around occupancy_init (visual hull)
+    hull_init_steps: int = 200  # SDF regression to the hull before rendering (0: off)
+    explore_samples: int = 32  # mask rays that find no surface: this many hull samples
+    # execution
+    compile: bool = False
+    autocast: Literal["off", "bf16", "fp16"] = "off"  # only ever used on CUDA
+    log_every: int = 25
+
+
+PRESETS: dict[str, FieldConfig] = {
+    # tests and previews: seconds to a minute on 2 CPU cores for a small scene
+    "quick": FieldConfig(
+        steps=600, lr_warmup_steps=30, n_levels=6, log2_table_size=14, base_resolution=8,
+        max_resolution=128, start_levels=3, level_every=50, hidden_dim=32, geo_feat_dim=7,
+        color_hidden_dim=32, color_hidden_layers=1, march_steps=192, samples_per_step=2**13,
+        max_rays_per_step=2048, cos_anneal_steps=100, occupancy_resolution=32,
+        occupancy_update_every=50, occupancy_warmup_steps=100, hull_init_steps=60,
+        log_every=20,
+    ),  # fmt: skip
+    # CPU: DTU at 800x600 in <= 20 min on 2 cores
+    "default": FieldConfig(),
+    # NeuS2-like on a GPU
+    "gpu": FieldConfig(
+        steps=20000, lr_warmup_steps=500, n_levels=16, log2_table_size=19,
+        max_resolution=2048, start_levels=8, level_every=500, march_steps=1024,
+        hull_init_steps=500,
+        samples_per_step=2**18, max_rays_per_step=2**16, cos_anneal_steps=2000,
+        occupancy_resolution=128, occupancy_update_every=16, occupancy_warmup_steps=500,
+        autocast="bf16", log_every=100,
+    ),  # fmt: skip
+}
+
+OVERRIDABLE: tuple[str, ...] = tuple(f.name for f in fields(FieldConfig))
+
+
+def resolve_preset(cfg: FieldParams) -> FieldConfig:
+    """The preset named by ``cfg.preset`` with every non-None override applied."""
+    base = PRESETS[cfg.preset]
+    overrides = {k: getattr(cfg, k) for k in OVERRIDABLE if getattr(cfg, k) is not None}
+    return replace(base, **overrides)
+
+
+def config_dict(cfg: FieldConfig) -> dict:
+    return asdict(cfg)

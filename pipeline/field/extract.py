@@ -1,0 +1,246 @@
+"""Triangle mesh of a neural SDF: marching cubes, largest component, vertex colours.
+
+The SDF is sampled (batched, no grad) on a regular grid in unit coordinates over the
+occupied region (the bounding box of ``occupancy`` plus a margin, else the unit cube),
+with ``resolution`` samples along the longest side. Outside the unit sphere the field
+is unconstrained by training, so the surface is intersected with it
+(``max(sdf, |x| - 1)``), and the volume is padded with a positive value, so the mesh
+is closed. scikit-image's marching cubes gives the surface, open3d's connected
+components keep the largest piece (floaters go).
+
+Vertex colour: the colour MLP at the vertex with the SDF gradient as normal and the
+view direction (the direction a ray travels) either the *opposite of the normal*
+(the paper's method: the ray that looks straight at the surface arrives along -n),
+or one fixed world direction (NeuS2-style export, a baseline).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import open3d as o3d
+import torch
+from skimage.measure import marching_cubes
+
+from pipeline.errors import ReconstructionError
+from pipeline.geometry import decompose_similarity, invert_similarity, transform_points
+
+ColorMethod = Literal["opposite_normal", "fixed_dir"]
+DEFAULT_FIXED_DIR = (0.0, 0.0, -1.0)  # world: looking straight down (board frame, z up)
+BATCH = 1 << 16
+PAD_SDF = 1.0  # value outside the sampled box (unit coordinates): "outside"
+
+
+@dataclass
+class MeshResult:
+    vertices_m: np.ndarray  # [V, 3] world (metres for metric cameras)
+    faces: np.ndarray  # [F, 3] int64, counter-clockwise seen from outside
+    colors: np.ndarray  # [V, 3] float32 in [0, 1]
+    normals: np.ndarray  # [V, 3] unit outward normals (world), from the SDF gradient
+    voxel_m: float = 0.0  # grid spacing in world units
+    n_components: int = 1  # connected components before keeping the largest
+
+    def to_open3d(self) -> o3d.geometry.TriangleMesh:
+        mesh = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(self.vertices_m), o3d.utility.Vector3iVector(self.faces)
+        )
+        mesh.vertex_colors = o3d.utility.Vector3dVector(self.colors.astype(np.float64))
+        mesh.vertex_normals = o3d.utility.Vector3dVector(self.normals.astype(np.float64))
+        return mesh
+
+
+@dataclass(frozen=True)
+class SampleGrid:
+    """Sample points ``lo + (i, j, k) * step`` in unit coordinates."""
+
+    lo: np.ndarray  # [3]
+    step: float
+    shape: tuple[int, int, int]
+
+    def points(self) -> np.ndarray:  # [N, 3] float32, C order (x slowest)
+        axes = [self.lo[a] + np.arange(n) * self.step for a, n in enumerate(self.shape)]
+        x, y, z = np.meshgrid(*axes, indexing="ij")
+        return np.stack([x, y, z], -1).reshape(-1, 3).astype(np.float32)
+
+
+def occupied_box(occupancy: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(lo [3], hi [3]) unit-cube box of the occupied cells of a [R, R, R] grid over
+    [-1, 1]^3 (cell i spans -1 + [i, i + 1] * 2 / R); the whole cube without one."""
+    if occupancy is None or not np.any(occupancy):
+        return -np.ones(3), np.ones(3)
+    occ = np.asarray(occupancy, bool)
+    cell = 2.0 / np.array(occ.shape)
+    idx = np.argwhere(occ)
+    return -1 + idx.min(0) * cell, -1 + (idx.max(0) + 1) * cell
+
+
+def extraction_grid(
+    resolution: int, occupancy: np.ndarray | None = None, margin_cells: int = 2
+) -> SampleGrid:
+    """``resolution`` samples along the longest side of the occupied box (+ margin)."""
+    if resolution < 8:
+        raise ValueError(f"resolution {resolution} is too small (>= 8)")
+    lo, hi = occupied_box(occupancy)
+    step = float(np.max(hi - lo)) / (resolution - 1 - 2 * margin_cells)
+    lo = np.maximum(lo - margin_cells * step, -1.0)
+    hi = np.minimum(hi + margin_cells * step, 1.0)
+    shape = tuple(int(n) for n in np.floor((hi - lo) / step + 1e-6).astype(int) + 1)
+    return SampleGrid(lo, step, shape)  # type: ignore[arg-type]
+
+
+def model_device(model: torch.nn.Module) -> torch.device:
+    for t in (*model.parameters(), *model.buffers()):
+        return t.device
+    return torch.device("cpu")
+
+
+@torch.no_grad()
+def sample_sdf(model: torch.nn.Module, grid: SampleGrid, batch: int = BATCH) -> np.ndarray:
+    """SDF [nx, ny, nz] float32 at the grid points, clipped to the unit sphere."""
+    pts = grid.points()
+    dev = model_device(model)
+    out = np.empty(len(pts), np.float32)
+    raw_lo, raw_hi = np.inf, -np.inf
+    for s in range(0, len(pts), batch):
+        x = torch.from_numpy(pts[s : s + batch]).to(dev)
+        d = model.sdf(x).float()  # [B]
+        raw_lo, raw_hi = min(raw_lo, float(d.min())), max(raw_hi, float(d.max()))
+        d = torch.maximum(d, torch.linalg.norm(x, dim=-1) - 1.0)
+        out[s : s + batch] = d.cpu().numpy()
+    if not np.all(np.isfinite(out)):
+        raise ReconstructionError("the field's SDF is not finite on the extraction grid: "
+                                  "training diverged, retrain the field")  # fmt: skip
+    if not raw_lo < 0 < raw_hi:  # else the only "surface" would be the clipping sphere
+        raise ReconstructionError(
+            f"the field has no surface in the object's region (SDF from {raw_lo:.3g} to "
+            f"{raw_hi:.3g}, never changes sign): check masks and cameras, or train longer"
+        )
+    return out.reshape(grid.shape)
+
+
+def surface(volume: np.ndarray, grid: SampleGrid) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes of the zero level: (vertices [V, 3] unit, faces [F, 3] outward)."""
+    if not (volume.min() < 0 < volume.max()):
+        raise ReconstructionError(
+            "the field has no surface in the object's region (SDF never changes sign): "
+            "check masks and cameras, or train longer"
+        )
+    padded = np.pad(volume, 1, constant_values=PAD_SDF)
+    # 'descent' (skimage's default) winds faces counter-clockwise seen from where the
+    # values grow: outside for an SDF (tested)
+    verts, faces, _, _ = marching_cubes(
+        padded,
+        level=0.0,
+        spacing=(grid.step,) * 3,
+        gradient_direction="descent",
+        allow_degenerate=False,
+    )
+    verts = verts - grid.step + grid.lo  # undo the padding, move to the grid's corner
+    return verts.astype(np.float64), faces.astype(np.int64)
+
+
+def largest_component(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """The largest connected component (by triangle count): (verts, faces, n_components)."""
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(verts), o3d.utility.Vector3iVector(faces.astype(np.int32))
+    )
+    clusters, n_tri, _ = mesh.cluster_connected_triangles()
+    clusters, n_tri = np.asarray(clusters), np.asarray(n_tri)
+    if len(n_tri) <= 1:
+        return verts, faces, len(n_tri)
+    keep = faces[clusters == int(np.argmax(n_tri))]
+    used, inverse = np.unique(keep, return_inverse=True)
+    return verts[used], inverse.reshape(-1, 3).astype(np.int64), len(n_tri)
+
+
+@torch.no_grad()
+def vertex_colors(
+    model: torch.nn.Module,
+    verts_unit: np.ndarray,  # [V, 3]
+    method: ColorMethod = "opposite_normal",
+    fixed_dir_unit: np.ndarray | None = None,  # [3] direction in unit coordinates
+    batch: int = BATCH,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(colours [V, 3] in [0, 1], unit normals [V, 3] in unit coordinates)."""
+    if method not in ("opposite_normal", "fixed_dir"):
+        raise ValueError(f"unknown colour method {method!r}")
+    dev = model_device(model)
+    fixed = None
+    if method == "fixed_dir":
+        d = np.asarray(DEFAULT_FIXED_DIR if fixed_dir_unit is None else fixed_dir_unit, float)
+        fixed = torch.tensor(d / np.linalg.norm(d), dtype=torch.float32, device=dev)
+    colors = np.empty((len(verts_unit), 3), np.float32)
+    normals = np.empty((len(verts_unit), 3), np.float32)
+    for s in range(0, len(verts_unit), batch):
+        x = torch.from_numpy(verts_unit[s : s + batch].astype(np.float32)).to(dev)
+        _, grad, feat = model.sdf_grad(x)
+        n = torch.nn.functional.normalize(grad.float(), dim=-1)  # [B, 3]
+        view = -n if fixed is None else fixed.expand_as(n)
+        rgb = model.color(x, n, view, feat)
+        colors[s : s + batch] = rgb.float().clamp(0, 1).cpu().numpy()
+        normals[s : s + batch] = n.cpu().numpy()
+    return colors, normals
+
+
+def extract_mesh(
+    model: torch.nn.Module,
+    unit_from_world: np.ndarray,
+    resolution: int,
+    occupancy: np.ndarray | None = None,
+    color: ColorMethod = "opposite_normal",
+    fixed_dir: np.ndarray | None = None,
+    keep_largest: bool = True,
+) -> MeshResult:
+    """The field's surface in world coordinates with vertex colours (see module doc).
+
+    ``occupancy``: bool [R, R, R] over the unit cube [-1, 1]^3 bounding the region to
+    mesh; ``fixed_dir``: world view direction for ``color="fixed_dir"`` (default
+    straight down).
+    """
+    grid = extraction_grid(resolution, occupancy)
+    verts, faces = surface(sample_sdf(model, grid), grid)
+    n_comp = 1
+    if keep_largest:
+        verts, faces, n_comp = largest_component(verts, faces)
+    _, rot, _ = decompose_similarity(unit_from_world)
+    fixed_unit = None
+    if color == "fixed_dir":
+        fixed_unit = rot @ np.asarray(DEFAULT_FIXED_DIR if fixed_dir is None else fixed_dir, float)
+    colors, normals_unit = vertex_colors(model, verts, color, fixed_unit)
+    world_from_unit = invert_similarity(unit_from_world)
+    scale = decompose_similarity(world_from_unit)[0]
+    return MeshResult(
+        vertices_m=transform_points(world_from_unit, verts),
+        faces=faces,
+        colors=colors,
+        normals=(normals_unit.astype(np.float64) @ rot).astype(np.float32),  # R^T n, row-wise
+        voxel_m=grid.step * scale,
+        n_components=n_comp,
+    )
+
+
+def mesh_stats(mesh: MeshResult, self_intersection: bool = False) -> dict:
+    """Vertex/face counts, closedness and watertightness and extents in mm.
+
+    ``closed``: every edge has exactly two faces and every vertex one fan (a closed
+    2-manifold surface, what marching cubes of a clipped field gives). ``watertight``
+    adds open3d's no-self-intersection test only when ``self_intersection`` is set:
+    that test is quadratic-ish (10 s for 60k faces on 2 cores), and marching cubes of
+    a noisy field can produce touching sheets within a voxel that it reports.
+    """
+    o3 = mesh.to_open3d()
+    lo, hi = mesh.vertices_m.min(0), mesh.vertices_m.max(0)
+    closed = bool(o3.is_edge_manifold(allow_boundary_edges=False) and o3.is_vertex_manifold())
+    stats = {"closed": closed}
+    if self_intersection:
+        stats["watertight"] = closed and not bool(o3.is_self_intersecting())
+    return {
+        "vertices": len(mesh.vertices_m),
+        "faces": len(mesh.faces),
+        **stats,
+        "components_before": mesh.n_components,
+        "extents_mm": [round(float(e) * 1000, 3) for e in hi - lo],
+        "voxel_mm": round(mesh.voxel_m * 1000, 4),
+    }

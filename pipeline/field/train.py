@@ -1,0 +1,307 @@
+"""train_field: fit a NeuSField to masked views (NeuS losses), resumable and deterministic.
+
+No file I/O: checkpoints are dicts handed to ``on_checkpoint`` (the stage saves them
+with torch.save) and accepted back as ``resume``. A resumed run ends with exactly
+the weights of an uninterrupted one: the state holds model, optimizer, occupancy
+grid, the sampling RNG, the adaptive ray count and the step.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812
+from tqdm import tqdm
+
+from pipeline.errors import InputError, ReconstructionError
+from pipeline.field.config import FieldConfig, config_dict, resolve_preset
+from pipeline.field.hull_init import fit_to_hull, strict_hull
+from pipeline.field.model import NeuSField
+from pipeline.field.render import OccupancyGrid, composite, march, neus_alpha, pad_to
+from pipeline.field.views import TrainView, ViewSet
+from pipeline.params import FieldParams
+
+__all__ = ["TrainResult", "TrainView", "pick_device", "train_field"]
+
+STATE_VERSION = 1
+HULL_FIT_RESOLUTION = 128  # grid of the warm start's target (strictly carved hull)
+
+
+@dataclass
+class TrainResult:
+    model: NeuSField
+    unit_from_world: np.ndarray  # [4, 4] similarity
+    log: list[dict] = field(default_factory=list)  # one row per log_every steps
+    state: dict = field(default_factory=dict)  # full resumable state (as checkpoints)
+    occupancy: OccupancyGrid | None = None
+
+
+def pick_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("field: device 'cuda' requested but no CUDA device is available")
+    return torch.device(device)
+
+
+def make_optimizer(model: NeuSField, cfg: FieldConfig, device: torch.device):
+    table = [model.encoding.table]
+    var = [model.variance]
+    rest = [p for n, p in model.named_parameters() if n not in ("encoding.table", "variance")]
+    groups = [
+        {"params": table, "lr": cfg.lr, "name": "encoding"},
+        {"params": rest, "lr": cfg.lr, "name": "mlp"},
+        {"params": var, "lr": cfg.lr, "name": "variance"},
+    ]
+    kw = {"betas": (0.9, 0.99), "eps": 1e-15}
+    try:  # fused Adam: one kernel per step (CPU since torch 2.4, CUDA)
+        return torch.optim.Adam(groups, fused=True, **kw)
+    except (RuntimeError, TypeError):
+        return torch.optim.Adam(groups, foreach=True, **kw)
+
+
+def lr_factor(step: int, cfg: FieldConfig) -> float:
+    """Linear warm-up, then cosine decay to lr_min_ratio at the last step."""
+    if step < cfg.lr_warmup_steps:
+        return (step + 1) / cfg.lr_warmup_steps
+    span = max(cfg.steps - cfg.lr_warmup_steps, 1)
+    p = min((step - cfg.lr_warmup_steps) / span, 1.0)
+    return cfg.lr_min_ratio + (1 - cfg.lr_min_ratio) * 0.5 * (1 + math.cos(math.pi * p))
+
+
+def active_levels(step: int, cfg: FieldConfig) -> int:
+    if cfg.level_every <= 0:
+        return cfg.n_levels
+    return min(cfg.n_levels, cfg.start_levels + step // cfg.level_every)
+
+
+class _Trainer:
+    def __init__(self, views, unit_from_world, fc: FieldConfig, seed: int, dev, occ_init):
+        self.cfg, self.dev = fc, dev
+        self.views = ViewSet(views, unit_from_world, dev)
+        with torch.random.fork_rng(devices=[]):  # model init from the seed, caller's RNG intact
+            torch.manual_seed(seed)
+            self.model = NeuSField(fc).to(dev)
+        self.opt = make_optimizer(self.model, fc, dev)
+        self.grid = OccupancyGrid(fc.occupancy_resolution, occ_init, fc.occupancy_dilate, dev)
+        self.hull = None
+        if occ_init is not None and fc.hull_init_steps > 0:  # the warm start's target shape
+            # finer than the sampling grid: its silhouettes decide which background rays
+            # start out opaque
+            res = max(fc.occupancy_resolution, HULL_FIT_RESOLUTION)
+            occ = OccupancyGrid(res, occ_init, 0, "cpu").base.numpy()
+            self.hull = torch.from_numpy(strict_hull(occ, views, unit_from_world)).to(dev)
+        self.gen = torch.Generator(device=dev)
+        self.gen.manual_seed(seed)
+        self.step = 0
+        self.samples_per_ray = fc.march_steps / 8.0  # EMA, sizes the ray batch to the bucket
+        self.log: list[dict] = []
+        self.hull_fit_err: float | None = None  # mean |sdf - hull sdf| after fit_hull
+        self.forward = self.model
+        if fc.compile:  # optional, never required: fixed shapes (padded bucket, masked levels)
+            self.model.use_masked_levels()
+            self.forward = torch.compile(self.model, dynamic=False)
+        use_amp = dev.type == "cuda" and fc.autocast != "off"
+        self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(fc.autocast)
+        self.use_amp = use_amp
+
+    def fit_hull(self) -> None:
+        """Start the SDF from the visual hull (occupancy_init, undilated)."""
+        cfg = self.cfg
+        if self.hull is None:
+            return
+        self.model.set_active_levels(active_levels(0, cfg))
+        err = fit_to_hull(self.model, self.hull, cfg.hull_init_steps,
+                          max(cfg.samples_per_step // 2, 1024), cfg.lr, self.gen)  # fmt: skip
+        self.hull_fit_err = err
+
+    # ------------------------------------------------------------------ state
+    def state(self) -> dict:
+        return {
+            "version": STATE_VERSION,
+            "config": config_dict(self.cfg),
+            "step": self.step,
+            "model": {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()},
+            "optimizer": copy.deepcopy(self.opt.state_dict()),
+            "occupancy": self.grid.state_dict(),
+            "rng": {"torch": self.gen.get_state().cpu()},
+            "samples_per_ray": self.samples_per_ray,
+            "log": list(self.log),
+            "hull_fit_abs_err": self.hull_fit_err,
+        }
+
+    def load(self, state: dict) -> None:
+        if state.get("version") != STATE_VERSION or state.get("config") != config_dict(self.cfg):
+            raise InputError(
+                "field: the checkpoint was written with other field settings; delete it "
+                "to start over, or restore the params it was trained with"
+            )
+        self.model.load_state_dict(state["model"])
+        self.opt.load_state_dict(state["optimizer"])
+        self.grid.load_state_dict(state["occupancy"])
+        self.gen.set_state(state["rng"]["torch"].to(self.gen.get_state().device))
+        self.step = int(state["step"])
+        self.samples_per_ray = float(state["samples_per_ray"])
+        self.log = list(state["log"])
+        self.hull_fit_err = state.get("hull_fit_abs_err")
+
+    # ------------------------------------------------------------------ one step
+    def _schedule(self) -> None:
+        cfg, step = self.cfg, self.step
+        self.model.set_active_levels(active_levels(step, cfg))
+        f = lr_factor(step, cfg)
+        for g in self.opt.param_groups:
+            g["lr"] = cfg.lr * f
+        if step >= cfg.occupancy_warmup_steps and step % cfg.occupancy_update_every == 0:
+            inv_s = float(self.model.inv_s().detach())
+            band = cfg.occupancy_band * max(0.5 * math.sqrt(3.0) * self.grid.cell, 3.0 / inv_s)
+            self.grid.update(self.model.sdf, band)
+
+    def _rays(self) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        n = int(cfg.samples_per_step / max(self.samples_per_ray, 1.0))
+        n = max(64, min(cfg.max_rays_per_step, n))
+        n_fg = int(round(n * cfg.fg_fraction))
+        pix = self.views.sample(n_fg, n - n_fg, self.gen)
+        return self.views.rays(pix)
+
+    def _evaluate(self, x: torch.Tensor, dirs: torch.Tensor):
+        try:
+            return self.forward(x, dirs)
+        except Exception as err:  # torch.compile is optional: fall back to eager
+            if self.forward is self.model:
+                raise
+            warnings.warn(f"field: torch.compile failed, continuing eager ({err})", stacklevel=2)
+            self.forward = self.model
+            return self.forward(x, dirs)
+
+    def train_step(self) -> dict:
+        cfg, model = self.cfg, self.model
+        self._schedule()
+        rays = self._rays()
+        n_rays = len(rays["dirs"])
+        jitter = torch.rand(n_rays, generator=self.gen, device=self.dev)
+        s = march(rays["origins"], rays["dirs"], self.grid, cfg.march_steps, jitter,
+                  cfg.samples_per_step, rays["mask"] > 0.5, cfg.explore_samples)  # fmt: skip
+        n = s.ray.numel()
+        self.samples_per_ray = 0.9 * self.samples_per_ray + 0.1 * max(n / n_rays, 0.5)
+        x, dirs = (pad_to(cfg.samples_per_step, s.x, s.dirs) if cfg.compile else (s.x, s.dirs))
+        with torch.autocast(self.dev.type, self.amp_dtype, enabled=self.use_amp):
+            sdf, grad, rgb = self._evaluate(x, dirs)
+        if len(x) > n:  # padded bucket
+            sdf, grad, rgb = sdf[:n], grad[:n], rgb[:n]
+        sdf, grad, rgb = sdf.float(), grad.float(), rgb.float()
+        cos_anneal = min(1.0, self.step / cfg.cos_anneal_steps) if cfg.cos_anneal_steps else 1.0
+        inv_s = model.inv_s()
+        alpha = neus_alpha(sdf, grad, s.dirs, inv_s,
+                           2.0 / cfg.march_steps, cos_anneal)  # fmt: skip
+        w = composite(alpha, s.ray, n_rays)
+        vals = torch.cat([rgb, torch.ones_like(alpha[:, None])], -1)  # [n, 4]
+        acc = torch.zeros(n_rays, 4, device=self.dev).index_add(0, s.ray, w[:, None] * vals)
+        terms = losses(cfg, rays, s.ray_ok, acc, grad)
+        loss = terms["loss"]
+        if not torch.isfinite(loss):
+            raise ReconstructionError(
+                f"field: the loss became {float(loss)} at step {self.step}; training stopped "
+                "(the last checkpoint is kept). Check the cameras/masks, or lower field.lr"
+            )
+        self.opt.zero_grad(set_to_none=True)
+        if loss.requires_grad:
+            loss.backward()
+            self.opt.step()
+        self.step += 1
+        row = {k: float(v.detach()) for k, v in terms.items()}
+        row["psnr"] = -10.0 * math.log10(max(row.pop("mse"), 1e-10))
+        return {**row, "s": float(inv_s.detach()), "n_rays": n_rays, "n_samples": n}
+
+
+def losses(cfg: FieldConfig, rays: dict, ray_ok: torch.Tensor, acc: torch.Tensor,
+           grad: torch.Tensor) -> dict[str, torch.Tensor]:  # fmt: skip
+    """Colour (mask pixels), eikonal and mask BCE terms from per-ray sums acc [R, 4]
+    (rgb, opacity) and the samples' SDF gradients grad [n, 3]."""
+    opacity = acc[:, 3]
+    col = ray_ok & (rays["mask"] > 0.5)
+    # Colour loss on mask pixels with the target as background: colour says where along
+    # the ray the surface is and what colour it has, the mask loss alone sets opacity (a
+    # black background would push the opacity out past the silhouette).
+    target = rays["rgb"][col]  # [r, 3]
+    err = acc[col, :3] - opacity[col, None] * target
+    zero = acc.sum() * 0.0  # keeps the graph when a term has no elements
+    if not err.numel():
+        rgb_loss, mse = zero, zero + float("nan")
+    elif cfg.rgb_loss == "huber":
+        rgb_loss = F.huber_loss(err, torch.zeros_like(err), delta=cfg.huber_delta)
+    else:
+        rgb_loss = err.abs().mean()
+    if err.numel():
+        mse = (err.detach() ** 2).mean()
+    gt = grad.t()  # [3, n]: the contiguous layout the model produced
+    eik = ((gt.square().sum(0).sqrt() - 1.0) ** 2).mean() if grad.numel() else zero
+    mk = ray_ok & rays["has_mask"]
+    o = opacity[mk].clamp(1e-4, 1.0 - 1e-4)
+    m = rays["mask"][mk]  # BCE by hand: a NaN must reach the finiteness check
+    mask_loss = -(m * o.log() + (1 - m) * (1 - o).log()).mean() if o.numel() else zero
+    loss = rgb_loss + cfg.eikonal_weight * eik + cfg.mask_weight * mask_loss
+    return {"loss": loss, "rgb_loss": rgb_loss, "eikonal": eik, "mask_loss": mask_loss,
+            "mse": mse}  # fmt: skip
+
+
+def train_field(
+    views: list[TrainView],
+    unit_from_world: np.ndarray,
+    cfg: FieldParams,
+    *,
+    occupancy_init: np.ndarray | None = None,
+    device: str = "auto",
+    resume: dict | None = None,
+    init_model_state: dict | None = None,
+    checkpoint_every: int = 0,
+    on_checkpoint: Callable[[dict], None] | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Train a NeuSField on ``views`` (world = metres) normalised by ``unit_from_world``.
+
+    occupancy_init: bool [R, R, R] over the unit cube [-1, 1]^3, indexed [ix, iy, iz]
+    (e.g. the visual hull); None = everywhere. ``device="auto"`` defers to cfg.device.
+    """
+    # Denormal floats (the tiny initial hash-table values, their gradients and Adam
+    # moments) slow CPU arithmetic several-fold; flushing them changes nothing useful.
+    # Process-wide (torch has no getter to restore it).
+    torch.set_flush_denormal(True)
+    fc = cfg if isinstance(cfg, FieldConfig) else resolve_preset(cfg)
+    seed = 0 if isinstance(cfg, FieldConfig) else cfg.seed
+    dev = pick_device(device if device != "auto" else getattr(cfg, "device", "auto"))
+    unit_from_world = np.asarray(unit_from_world, float)
+    tr = _Trainer(views, unit_from_world, fc, seed, dev, occupancy_init)
+    if init_model_state is not None:
+        tr.model.load_state_dict(init_model_state)
+    if resume is not None:
+        tr.load(resume)
+    elif init_model_state is None and occupancy_init is not None:
+        tr.fit_hull()
+    bar = tqdm(total=fc.steps, initial=tr.step, disable=None if progress else True,
+               file=sys.stderr, desc="field", dynamic_ncols=True)  # fmt: skip
+    t0 = time.perf_counter()
+    while tr.step < fc.steps:
+        row = tr.train_step()
+        bar.update(1)
+        if tr.step % fc.log_every == 0 or tr.step == fc.steps:
+            row = {"step": tr.step, **row, "lr": fc.lr * lr_factor(tr.step - 1, fc),
+                   "levels": tr.model.encoding.n_active,
+                   "time_s": round(time.perf_counter() - t0, 3)}  # fmt: skip
+            tr.log.append(row)
+            bar.set_postfix(loss=f"{row['loss']:.4f}", psnr=f"{row['psnr']:.2f}",
+                            s=f"{row['s']:.0f}")  # fmt: skip
+        if checkpoint_every and on_checkpoint and tr.step % checkpoint_every == 0:
+            on_checkpoint(tr.state())
+    bar.close()
+    tr.model.eval()
+    return TrainResult(tr.model, unit_from_world, tr.log, tr.state(), tr.grid)

@@ -1,0 +1,172 @@
+"""Object masks of every frame of a video (stage `mask`).
+
+Methods (``mask.method``):
+
+- ``geometric`` (default, no operator, no weights): the SfM points standing on the table
+  (board frame from the marker stage) locate the object; its 3D region is projected into
+  every frame to seed GrabCut, and a visual hull of the masks keeps them consistent along
+  the video (geometric.py, propagate.py). A table cue by plane parallax (plane.py) marks
+  table pixels and what stands off the table.
+- ``box``: a box around the object in one frame (``videos.<id>.mask_box``) is lifted to a
+  3D region through the cameras, then the same propagation (box.py). No board needed.
+- ``sam2``: SAM2's video predictor prompted with the user's box, or with the box of the
+  geometric method's most consistent frame (sam2.py; optional package and weights).
+
+``segment_video`` runs one and flags unusable frames (quality.py).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.mask.box import segment_box
+from pipeline.mask.geometric import NO_POINTS_HINT, ScenePoints, geometric_region, object_points
+from pipeline.mask.plane import TableCue
+from pipeline.mask.propagate import Refined, refine
+from pipeline.mask.quality import check_video, flag_frames, mask_stats, video_metrics
+from pipeline.mask.views import View, scene_centre
+from pipeline.params import MaskBox, MaskParams
+
+__all__ = ["MaskResult", "ScenePoints", "View", "segment_video"]
+
+
+@dataclass
+class MaskResult:
+    method: str
+    names: list[str]  # video order
+    masks: list[np.ndarray]  # bool [H, W] per frame
+    flags: list[str | None]  # why a frame is unusable, or None
+    stats: list[dict]  # quality.mask_stats per frame
+    agreement: np.ndarray | None  # [N] mask vs visual hull (None for sam2)
+    prompt: dict | None = None  # the box used (box, sam2)
+    rounds: list[dict] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    @property
+    def usable(self) -> list[bool]:
+        return [f is None for f in self.flags]
+
+    def including(self, all_names: list[str], shape: tuple[int, int], reason: str) -> MaskResult:
+        """The result over ``all_names`` (video order): frames it lacks get an empty,
+        unusable mask flagged with ``reason``."""
+        have = dict(zip(self.names, range(len(self.names)), strict=True))
+        empty = np.zeros(shape, bool)
+        masks, flags, stats, agree = [], [], [], []
+        for name in all_names:
+            i = have.get(name)
+            masks.append(empty if i is None else self.masks[i])
+            flags.append(reason if i is None else self.flags[i])
+            stats.append(mask_stats(empty) if i is None else self.stats[i])
+            if self.agreement is not None:
+                agree.append(0.0 if i is None else float(self.agreement[i]))
+        return MaskResult(self.method, list(all_names), masks, flags, stats,
+                          None if self.agreement is None else np.array(agree), self.prompt,
+                          self.rounds, self.wall_s)  # fmt: skip
+
+    def manifest(self, video: str) -> dict:
+        frames = []
+        for i, name in enumerate(self.names):
+            s = self.stats[i]
+            entry = {"name": name, "area_px": s["area_px"], "area_frac": round(s["area_frac"], 6),
+                     "bbox_px": s["bbox_px"], "touches_border": s["touches_border"],
+                     "border_frac": round(s["border_frac"], 4), "usable": self.flags[i] is None,
+                     "flag": self.flags[i]}  # fmt: skip
+            if self.agreement is not None:
+                entry["agreement"] = round(float(self.agreement[i]), 4)
+            frames.append(entry)
+        return {"schema": "neuralmeshing.masks/1", "video": video, "method": self.method,
+                "prompt": self.prompt, "frames": frames}  # fmt: skip
+
+    def metrics(self, video: str) -> dict:
+        out = {"video": video, "method": self.method,
+               **video_metrics(self.names, self.stats, self.flags, self.agreement),
+               "wall_s": round(self.wall_s, 3),
+               "s_per_frame": round(self.wall_s / max(len(self.names), 1), 4),
+               "rounds": self.rounds}  # fmt: skip
+        return out
+
+
+def _geometric(
+    views: list[View], p: MaskParams, points: ScenePoints | None, table: bool
+) -> Refined:
+    if not table:
+        raise InputError(
+            "mask.method geometric needs the table plane, which the marker stage gives (it "
+            f"found no board: scaled is false): {NO_POINTS_HINT}"
+        )
+    centre = scene_centre(views)
+    obj = object_points(points or ScenePoints.empty(), centre, p)
+    cue = _cue(views, centre, p, table)
+    region = geometric_region(obj, views, p, cue)
+    return refine(views, region, p, cue=cue)
+
+
+def _cue(views: list[View], centre: np.ndarray, p: MaskParams, table: bool) -> TableCue | None:
+    if not (table and p.plane_cue):
+        return None
+    cue = TableCue(views, centre, p.plane_diff_max, p.plane_texture_min)
+    cue.prepare(p.n_jobs)
+    return cue
+
+
+def _box(views, p, points, table, box: MaskBox | None) -> Refined:
+    if box is None:
+        raise InputError(
+            "mask.method is box but this video has no box: set videos.<id>.mask_box "
+            "({frame: <frame file name>, box_px: [x0, y0, x1, y1]}) or run "
+            "`neuralmeshing select-box <video>`"
+        )
+    cue = _cue(views, scene_centre(views), p, table)
+    return segment_box(views, box.frame, box.box_px, p, points=points, table=table, cue=cue)
+
+
+def _sam2(views, p, points, table, box: MaskBox | None) -> tuple[list[np.ndarray], dict]:
+    from pipeline.mask.sam2 import check_available, segment_sam2
+
+    check_available(p)  # before any other work
+    names = [v.name for v in views]
+    if box is not None:
+        if box.frame not in names:
+            raise InputError(f"mask box frame {box.frame!r} is not a registered frame")
+        prompt = {"frame": box.frame, "box_px": list(box.box_px), "source": "user"}
+    else:
+        geo = _geometric(views, p, points, table)
+        best = int(np.argmax(geo.agreement))
+        x0, y0, x1, y1 = mask_stats(geo.masks[best])["bbox_px"]
+        prompt = {"frame": names[best], "box_px": [x0, y0, x1, y1], "source": "geometric"}
+    masks = segment_sam2([v.image for v in views], names.index(prompt["frame"]),
+                         tuple(prompt["box_px"]), p)  # fmt: skip
+    return masks, prompt
+
+
+def segment_video(
+    views: list[View],
+    p: MaskParams,
+    points: ScenePoints | None = None,
+    table: bool = False,
+    box: MaskBox | None = None,
+) -> MaskResult:
+    """Masks of all views (world = board frame with the table at z = 0 when ``table``).
+    InputError when nothing usable comes out."""
+    t0 = time.perf_counter()
+    if not views:
+        raise InputError("no registered frame to mask")
+    prompt, agreement, rounds = None, None, []
+    if p.method == "sam2":
+        masks, prompt = _sam2(views, p, points, table, box)
+    else:
+        res = _geometric(views, p, points, table) if p.method == "geometric" else _box(
+            views, p, points, table, box)  # fmt: skip
+        masks, agreement, rounds = res.masks, res.agreement, res.rounds
+        if box is not None and p.method == "box":
+            prompt = {"frame": box.frame, "box_px": list(box.box_px), "source": "user"}
+    names = [v.name for v in views]
+    stats = [mask_stats(m) for m in masks]
+    flags = flag_frames(stats, agreement, p)
+    check_video(names, flags, p)
+    return MaskResult(p.method, names, masks, flags, stats, agreement, prompt, rounds,
+                      time.perf_counter() - t0)  # fmt: skip

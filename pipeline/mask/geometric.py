@@ -1,0 +1,179 @@
+"""Method `geometric`: the object is the cluster of SfM points standing on the table.
+
+The marker stage puts the SfM model in the board frame (metres, table z = 0), so the
+points above the table are the object's (plus noise). DBSCAN (open3d) groups them; the
+object is the biggest cluster near the point the cameras look at. SfM points are sparse
+on an object (tens), so they only say where it is: the first 3D region is what the table
+cue (plane.py) says is not table around them in every view, down to the table; without
+the cue, their convex hull extended down to the table and grown by a margin.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy import ndimage
+
+from pipeline.errors import InputError
+from pipeline.hull import VoxelGrid, project
+from pipeline.mask.carve import carve_coarse_to_fine
+from pipeline.mask.plane import TableCue
+from pipeline.mask.propagate import parallel_map
+from pipeline.mask.region import (
+    FIRST_VOXEL_PX,
+    Region,
+    convex_occupancy,
+    grid_around,
+    stand_on_table,
+    with_footprint,
+)
+from pipeline.mask.views import View
+from pipeline.params import MaskParams
+
+RISE = 3  # an object's cluster rises this many min_height_m above the table
+
+NO_POINTS_HINT = (
+    "draw the object's box in one frame (`neuralmeshing select-box <video>`, or set "
+    "videos.<id>.mask_box by hand) and set mask.method: box"
+)
+
+
+@dataclass
+class ScenePoints:
+    """SfM points in the world frame with their quality."""
+
+    xyz: np.ndarray  # [N, 3]
+    error_px: np.ndarray  # [N] mean reprojection error
+    track_length: np.ndarray  # [N] images that see the point
+
+    @classmethod
+    def empty(cls) -> ScenePoints:
+        return cls(np.zeros((0, 3)), np.zeros(0), np.zeros(0, int))
+
+
+def candidate_points(points: ScenePoints, centre: np.ndarray, p: MaskParams) -> np.ndarray:
+    """[M, 3] reliable points above the table within ``max_radius_m`` of the centre."""
+    xyz = points.xyz
+    radial = np.linalg.norm(xyz[:, :2] - centre[:2], axis=1)
+    keep = (
+        np.all(np.isfinite(xyz), axis=1)
+        & (points.error_px <= p.max_point_error_px)
+        & (points.track_length >= p.min_track_length)
+        & (xyz[:, 2] > p.min_height_m)
+        & (radial <= p.max_radius_m)
+    )
+    return xyz[keep]
+
+
+def clusters(points: np.ndarray, eps_m: float, min_points: int) -> list[np.ndarray]:
+    """DBSCAN clusters (open3d) of the points, biggest first; noise dropped."""
+    if len(points) < min_points:
+        return []
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    labels = np.asarray(cloud.cluster_dbscan(eps=eps_m, min_points=min_points))
+    found = [points[labels == k] for k in range(labels.max() + 1)]
+    return sorted(found, key=len, reverse=True)
+
+
+def pick_object(found: list[np.ndarray], centre: np.ndarray, p: MaskParams) -> np.ndarray | None:
+    """The cluster nearest the scene centre (horizontally) among the substantial ones: at
+    least a quarter of the biggest, and rising RISE x min_height_m above the table (flat
+    clusters just above it are table noise, e.g. on the board's repetitive pattern)."""
+    standing = [c for c in found if c[:, 2].max() >= RISE * p.min_height_m]
+    if not standing:
+        return None
+    biggest = max(len(c) for c in standing)
+    big = [c for c in standing if len(c) >= max(p.cluster_min_points, biggest / 4)]
+    dist = [np.linalg.norm(np.median(c[:, :2], 0) - centre[:2]) for c in big]
+    return big[int(np.argmin(dist))]
+
+
+def object_points(points: ScenePoints, centre: np.ndarray, p: MaskParams) -> np.ndarray:
+    """[M, 3] SfM points on the object; InputError when nothing stands on the table."""
+    cand = candidate_points(points, centre, p)
+    found = clusters(cand, p.cluster_eps_m, p.cluster_min_points)
+    obj = pick_object(found, centre, p) if found else None
+    if obj is None:
+        raise InputError(
+            f"no cluster of SfM points stands above the table plane ({len(cand)} points higher "
+            f"than mask.min_height_m = {p.min_height_m} m within mask.max_radius_m = "
+            f"{p.max_radius_m} m of the scene centre, of {len(points.xyz)}; a cluster needs "
+            f"mask.cluster_min_points = {p.cluster_min_points} rising {RISE} x min_height_m): "
+            f"is the object textured and in view? Otherwise {NO_POINTS_HINT}"
+        )
+    return obj
+
+
+def object_grid(obj: np.ndarray, p: MaskParams, views: list[View]):
+    """Voxel grid from the table up around the object points, padded by ``search_margin_m``
+    plus 20 % of their extent: SfM finds few points on an object (a soup can: 5-20), on
+    its textured parts only; the object may reach that far past them."""
+    pts = with_footprint(obj)
+    lo, hi = pts.min(0), pts.max(0)
+    pad = p.search_margin_m + 0.2 * float(np.max(hi - lo))
+    return grid_around(lo - pad, hi + pad, p.voxels, floor=True, views=views,
+                       voxel_px=FIRST_VOXEL_PX)
+
+
+def geometric_region(
+    obj: np.ndarray, views: list[View], p: MaskParams, cue: TableCue | None = None
+) -> Region:
+    """First region. Without the table cue: convex hull of the object points and their feet
+    on the table, grown by ``margin_m``. With it: the grid carved by every view's
+    not-table pixels (what stands on the table near the points), standing on the table."""
+    grid = object_grid(obj, p, views)
+    if cue is None:
+        occ = convex_occupancy(grid, with_footprint(obj), p.margin_m)
+        return Region(grid, occ, obj, table=True)
+    boxes = [grid_box(grid, v) for v in views]
+
+    def not_table_of(i: int, view: View) -> np.ndarray:
+        box = boxes[i]
+        return ~cue.table(i, box) if box else np.ones(view.shape, bool)
+
+    not_table = parallel_map(not_table_of, views, p.n_jobs, "mask: table cue")
+    cams = np.stack([v.cam_from_world for v in views])
+    occ = carve_coarse_to_fine(grid, not_table, [v.intr for v in views], cams,
+                               max_misses=math.floor(p.hull_miss_frac * len(views)))  # fmt: skip
+    occ = component_with(occ, grid, obj)
+    if not occ.any():
+        raise InputError(
+            "the table cue leaves nothing standing where the SfM points are: the points are "
+            f"not on an object. Set mask.plane_cue: false, or {NO_POINTS_HINT}"
+        )
+    return Region(grid, stand_on_table(occ, grid), obj, table=True)
+
+
+def grid_box(grid: VoxelGrid, view: View, pad_px: int = 8) -> tuple[slice, slice] | None:
+    """Image crop (rows, cols) around the grid's projection, or None if it is not in view."""
+    corners = np.stack(np.meshgrid(*[[grid.origin_m[a], grid.upper_m[a]] for a in range(3)],
+                                   indexing="ij"), -1).reshape(-1, 3)  # fmt: skip
+    uv, depth = project(corners, view.intr, view.cam_from_world)
+    if np.any(depth <= 0):
+        return (slice(0, view.shape[0]), slice(0, view.shape[1]))
+    h, w = view.shape
+    x0, y0 = np.floor(uv.min(0)).astype(int) - pad_px
+    x1, y1 = np.ceil(uv.max(0)).astype(int) + pad_px
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return (slice(y0, y1), slice(x0, x1))
+
+
+def component_with(occupied: np.ndarray, grid: VoxelGrid, points: np.ndarray) -> np.ndarray:
+    """The 26-connected component of the occupancy holding most of the points (else the
+    largest)."""
+    labels, n = ndimage.label(occupied, structure=np.ones((3, 3, 3), bool))
+    if n == 0:
+        return occupied
+    ijk, inside = grid.index_of(points)
+    hits = labels[tuple(ijk[inside].T)]
+    hits = hits[hits > 0]
+    if len(hits):
+        return labels == int(np.bincount(hits).argmax())
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0
+    return labels == int(sizes.argmax())

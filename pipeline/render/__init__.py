@@ -1,0 +1,1 @@
+"""Rerendering meshes into cameras and image error metrics (shared by evaluation stages)."""

@@ -1,0 +1,277 @@
+"""Stage `field` (per video): train the neural SDF on the masked frames, metric board frame.
+
+    python -m stages.field --params params.yaml --video upright \\
+        --in-frames data/frames/upright --in-sfm data/sfm/upright \\
+        --in-marker data/markers/upright.json --in-masks data/masks/upright \\
+        --out-field data/fields/upright --out-log data/plots/field/upright.csv \\
+        --out-metrics data/metrics/field/upright.json [--work data/work/field/upright]
+
+Frames used: kept, registered, with a usable mask. Cameras go to the board frame in
+metres with the marker's ``world_from_sfm`` (SfM units when the video is unscaled).
+The object's region (visual hull -> unit sphere, occupancy init) comes from
+pipeline/field/bounds.py. Training checkpoints every ``--checkpoint-every`` steps
+into ``--work`` (outside DVC's outputs), keyed by a hash of everything the result
+depends on, so a killed ``dvc repro`` continues where it stopped and ends with the
+same weights as an uninterrupted run. Writes ``<out-field>/{model.pt, field.json}``,
+the training log CSV (``dvc plots``) and the metrics JSON, all or nothing.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import logging
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from pipeline.cameras import CameraSet
+from pipeline.errors import InputError
+from pipeline.field.bounds import ObjectBounds, object_bounds
+from pipeline.field.config import config_dict, resolve_preset
+from pipeline.field.train import train_field
+from pipeline.field.views import TrainView
+from pipeline.io.atomic import atomic_file, write_json
+from pipeline.io.field import load_checkpoint, save_checkpoint, write_field
+from pipeline.io.masks import read_masks
+from pipeline.io.stage_inputs import read_cameras, read_frames, read_stage_json
+from pipeline.params import BoundsParams, FieldParams, load_params
+from stages._common import run_stage, split_paths, stage_parser
+
+STAGE = "field"
+INPUTS = ["frames", "sfm", "marker", "masks"]
+OUTPUTS = ["field", "log", "metrics"]
+DEFAULT_WORK = Path("data/work/field")
+CHECKPOINT = "checkpoint.pt"
+KEY_FILE = "key.json"
+CHECKPOINT_EVERY = 200
+MIN_VIEWS = 5
+CACHE_VERSION = 1  # bump when the meaning of a checkpoint changes
+log = logging.getLogger(__name__)
+
+
+def load_views(
+    frames_dir: Path, sfm_dir: Path, marker_path: Path, masks_dir: Path
+) -> tuple[list[TrainView], CameraSet, bool]:
+    """The training views (video order), their cameras in the output world, scaled?"""
+    _, kept = read_frames(frames_dir)
+    cams = read_cameras(sfm_dir)
+    marker = read_stage_json(marker_path, "marker")
+    _, masks = read_masks(masks_dir)
+    scaled = bool(marker.get("scaled", False))
+    world_from_sfm = np.asarray(marker.get("world_from_sfm", np.eye(4)), float)
+    cams = cams.transformed(world_from_sfm, units="m" if scaled else cams.units)
+    names = [f["name"] for f in kept if f["name"] in cams.names and f["name"] in masks]
+    if len(names) < MIN_VIEWS:
+        raise InputError(
+            f"only {len(names)} frames have both a camera and a usable mask (kept "
+            f"{len(kept)}, registered {len(cams)}, usable masks {len(masks)}); the field "
+            f"needs at least {MIN_VIEWS}: check the mask stage's manifest and contact sheet"
+        )
+    cams = cams.subset(names)
+    views = []
+    for i, name in enumerate(names):
+        bgr = cv2.imread(str(frames_dir / "images" / name), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(f"cannot read frame {frames_dir / 'images' / name}")
+        intr, mask = cams.intrinsics_of(i), masks[name]
+        if bgr.shape[:2] != (intr.height, intr.width) or mask.shape != bgr.shape[:2]:
+            raise InputError(
+                f"{name}: image {bgr.shape[1]}x{bgr.shape[0]}, mask {mask.shape[1]}x"
+                f"{mask.shape[0]}, camera {intr.width}x{intr.height} differ: rerun the stages"
+            )
+        views.append(TrainView(name, np.ascontiguousarray(bgr[..., ::-1]), mask, intr,
+                               cams.cam_from_world[i], video=""))  # fmt: skip
+    return views, cams, scaled
+
+
+def cache_key(views: list[TrainView], field: FieldParams, bounds: BoundsParams) -> str:
+    """Hash of everything a checkpoint depends on: pixels, masks, cameras, params, versions."""
+    h = hashlib.sha256()
+    meta = {
+        "version": CACHE_VERSION,
+        "torch": torch.__version__,
+        "field": field.model_dump(mode="json"),
+        "bounds": bounds.model_dump(mode="json"),
+    }
+    h.update(json.dumps(meta, sort_keys=True).encode())
+    for v in views:
+        h.update(v.name.encode())
+        h.update(np.ascontiguousarray(v.image).tobytes())
+        h.update(np.packbits(v.mask).tobytes())
+        h.update(json.dumps(v.intrinsics.to_dict(), sort_keys=True).encode())
+        h.update(np.round(np.asarray(v.cam_from_world, float), 12).tobytes())
+    return h.hexdigest()[:20]
+
+
+def open_work(work: Path, key: str) -> dict | None:
+    """The checkpoint to resume from when ``work`` holds one for this key (else clear it)."""
+    key_file = work / KEY_FILE
+    if key_file.is_file():
+        try:
+            same = json.loads(key_file.read_text()).get("key") == key
+        except (json.JSONDecodeError, OSError):
+            same = False
+        if same:
+            return load_checkpoint(work / CHECKPOINT)
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    write_json(key_file, {"key": key})
+    return None
+
+
+def with_s_per_step(rows: list[dict]) -> list[dict]:
+    """Rows with ``s_per_step`` from the cumulative ``time_s`` when the log lacks it
+    (``time_s`` restarts at a resume: then the row's own time over its steps)."""
+    out, prev_step, prev_t = [], 0, 0.0
+    for r in rows:
+        r = dict(r)
+        t, step = r.get("time_s"), int(r["step"])
+        if "s_per_step" not in r and isinstance(t, (int, float)) and step > prev_step:
+            dt = t - prev_t if t >= prev_t else t
+            r["s_per_step"] = round(dt / (step - prev_step), 5)
+        prev_step, prev_t = step, float(t) if isinstance(t, (int, float)) else prev_t
+        out.append(r)
+    return out
+
+
+def log_csv(rows: list[dict]) -> str:
+    """The training log as CSV: step first, then the other numeric columns."""
+    keys = ["step", "loss", "psnr", "s_per_step"]
+    extra = sorted({k for r in rows for k, v in r.items()
+                    if k not in keys and isinstance(v, (int, float))})  # fmt: skip
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys + extra, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: r.get(k, "") for k in keys + extra})
+    return buf.getvalue()
+
+
+def _final(rows: list[dict], key: str, n: int = 5) -> float | None:
+    vals = [float(r[key]) for r in rows[-n:] if isinstance(r.get(key), (int, float))]
+    return float(np.mean(vals)) if vals else None
+
+
+def main(
+    params: dict,
+    inputs: dict[str, Path],
+    outputs: dict[str, Path],
+    video: str,
+    *,
+    checkpoint_every: int = CHECKPOINT_EVERY,
+    after_checkpoint: Callable[[dict], None] | None = None,
+) -> None:
+    """``after_checkpoint`` runs after each checkpoint is on disk (tests simulate kills)."""
+    field, bounds_params = params["field"], params["bounds"]
+    t0 = time.perf_counter()
+    # Denormal floats (the tiny initial hash-table values and their gradients) made the
+    # first CPU steps ~7x slower; flushing them to zero costs nothing in accuracy.
+    torch.set_flush_denormal(True)
+    views, cams, scaled = load_views(Path(inputs["frames"]), Path(inputs["sfm"]),
+                                     Path(inputs["marker"]), Path(inputs["masks"]))  # fmt: skip
+    for v in views:
+        v.video = video
+    cfg = resolve_preset(field)
+    bounds = object_bounds([v.mask for v in views], cams.intrinsics, cams.cam_from_world,
+                           bounds_params, board_frame=scaled,
+                           occupancy_resolution=cfg.occupancy_resolution)  # fmt: skip
+    work = Path(inputs.get("work") or DEFAULT_WORK / video)
+    key = cache_key(views, field, bounds_params)
+    resume = open_work(work, key)
+
+    def on_checkpoint(state: dict) -> None:
+        save_checkpoint(work / CHECKPOINT, state)
+        if after_checkpoint is not None:
+            after_checkpoint(state)
+
+    t_train = time.perf_counter()
+    result = train_field(
+        views, bounds.unit_from_world, field, occupancy_init=bounds.occupancy,
+        device=field.device, resume=resume, checkpoint_every=checkpoint_every,
+        on_checkpoint=on_checkpoint,
+    )  # fmt: skip
+    train_s = time.perf_counter() - t_train
+    save_checkpoint(work / CHECKPOINT, result.state)  # a rerun of a finished run is instant
+    write_outputs(outputs, result, bounds, cfg_dict=config_dict(cfg), field=field, views=views,
+                  scaled=scaled, video=video, key=key, resumed=resume is not None,
+                  times={"train": train_s, "stage": time.perf_counter() - t0})  # fmt: skip
+
+
+def write_outputs(outputs, result, bounds: ObjectBounds, *, cfg_dict, field: FieldParams,
+                  views, scaled, video, key, resumed, times) -> None:  # fmt: skip
+    rows = with_s_per_step(result.log)
+    steps = int(rows[-1]["step"]) if rows else int(cfg_dict["steps"])
+    final = {"loss": _final(rows, "loss"), "psnr": _final(rows, "psnr"),
+             "s_per_step": _final(rows, "s_per_step", n=len(rows) or 1)}  # fmt: skip
+    info = {
+        "video": video,
+        "unit_from_world": np.asarray(result.unit_from_world).tolist(),
+        "units": "m" if scaled else "sfm",
+        "board_frame": scaled,
+        "preset": field.preset,
+        "config": cfg_dict,
+        "frames": [v.name for v in views],
+        "steps": steps,
+        "final": final,
+        "bounds": bounds.to_dict(),
+        "cache_key": key,
+    }
+    state = {
+        "config": result.model.config_dict(),
+        "model": {k: v.detach().cpu() for k, v in result.model.state_dict().items()},
+        "unit_from_world": np.asarray(result.unit_from_world),
+        "occupancy": bounds.occupancy,
+    }
+    metrics = {
+        "video": video, "n_views": len(views), "steps": steps, **final,
+        "train_s": round(times["train"], 2), "stage_s": round(times["stage"], 2),
+        "resumed": resumed, "units": "m" if scaled else "sfm", "radius": bounds.radius,
+        "hull_extents": [float(e) for e in bounds.hull_hi - bounds.hull_lo],
+    }  # fmt: skip
+    out_field, out_log = Path(outputs["field"]), Path(outputs["log"])
+    write_field(out_field, state, info)
+    try:
+        with atomic_file(out_log) as f:
+            f.write(log_csv(rows))
+        write_json(outputs["metrics"], metrics)
+    except BaseException:
+        shutil.rmtree(out_field, ignore_errors=True)
+        out_log.unlink(missing_ok=True)
+        raise
+    psnr = "n/a" if final["psnr"] is None else f"{final['psnr']:.2f} dB"
+    print(f"field[{video}]: {len(views)} views, {steps} steps in {times['train']:.0f} s, "
+          f"training PSNR {psnr}", file=sys.stderr)  # fmt: skip
+
+
+def cli(argv: list[str] | None = None) -> int:
+    parser = stage_parser(__doc__.splitlines()[0], INPUTS, OUTPUTS)
+    parser.add_argument("--work", type=Path, default=None,
+                        help=f"checkpoint cache (default {DEFAULT_WORK}/<video>)")  # fmt: skip
+    parser.add_argument("--checkpoint-every", type=int, default=CHECKPOINT_EVERY)
+    args = parser.parse_args(argv)
+    if not args.video:
+        parser.error("--video is required")
+    ins, outs = split_paths(args)
+    ins["work"] = args.work
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(message)s")
+
+    def go() -> None:
+        main(load_params(args.params, "field", "bounds"), ins, outs, args.video,
+             checkpoint_every=args.checkpoint_every)  # fmt: skip
+
+    return run_stage(STAGE, args.video, go)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,357 @@
+"""Neural field core: hash grid vs a slow reference, hand gradient vs autograd,
+rendering pieces vs loops, resume/determinism, and a field that learns a sphere."""
+
+from __future__ import annotations
+
+import io
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from pipeline.cameras import Intrinsics
+from pipeline.errors import ReconstructionError
+from pipeline.field.config import OVERRIDABLE, PRESETS, FieldConfig, resolve_preset
+from pipeline.field.encoding import HashGrid, encode_reference
+from pipeline.field.hull_init import fit_to_hull
+from pipeline.field.model import NeuSField
+from pipeline.field.render import OccupancyGrid, composite, march, sphere_bounds
+from pipeline.field.train import TrainView, train_field
+from pipeline.field.views import ViewSet, camera_rays
+from pipeline.geometry import look_at_cam_from_world, make_transform
+from pipeline.params import FieldParams
+
+CENTER = np.array([0.02, -0.01, 0.06])  # world metres
+RADIUS = 0.05
+
+
+# ---------------------------------------------------------------- analytic scene
+def sphere_texture(p: np.ndarray) -> np.ndarray:
+    q = (p - CENTER) / RADIUS  # [N, 3] on the unit sphere
+    return np.clip(np.stack([0.5 + 0.4 * np.sin(4 * q[:, 0] + 1), 0.5 + 0.4 * np.sin(5 * q[:, 1]),
+                             0.5 + 0.4 * np.cos(3 * q[:, 2])], -1), 0, 1)  # fmt: skip
+
+
+def sphere_views(n: int = 24, w: int = 96, h: int = 72, dist: float = 0.3) -> list[TrainView]:
+    """Analytic ray-sphere renders (textured sphere, noisy background, exact masks)."""
+    rng = np.random.default_rng(0)
+    f = w / (2 * np.tan(np.radians(35.0) / 2))
+    intr = Intrinsics(w, h, f, f, (w - 1) / 2, (h - 1) / 2)
+    uu, vv = np.meshgrid(np.arange(w), np.arange(h))
+    views = []
+    for i in range(n):
+        z = 1 - 1.6 * (i + 0.5) / n  # spiral from the top to well below the equator
+        phi = np.pi * (3 - np.sqrt(5)) * i
+        eye = CENTER + dist * np.array([np.sqrt(1 - z * z) * np.cos(phi),
+                                        np.sqrt(1 - z * z) * np.sin(phi), z])  # fmt: skip
+        cfw = look_at_cam_from_world(eye, CENTER)
+        o, d = camera_rays(intr, np.linalg.inv(cfw), uu.ravel(), vv.ravel())
+        oc = o - CENTER
+        b = (d * oc).sum(-1)
+        disc = b * b - ((oc * oc).sum(-1) - RADIUS**2)
+        hit = disc > 0
+        p = o + (-b - np.sqrt(np.maximum(disc, 0)))[:, None] * d
+        img = np.where(hit[:, None], sphere_texture(p), 0.3 + 0.2 * rng.random((len(d), 3)))
+        views.append(TrainView(f"v{i:02d}", (img.reshape(h, w, 3) * 255 + 0.5).astype(np.uint8),
+                               hit.reshape(h, w), intr, cfw))  # fmt: skip
+    return views
+
+
+def unit_from_world() -> np.ndarray:
+    s = 1 / 0.09  # the sphere ends up with radius 0.56, slightly off-centre
+    return make_transform(np.eye(3) * s, -s * (CENTER + [0.004, -0.003, 0.002]))
+
+
+@pytest.fixture(scope="module")
+def views() -> list[TrainView]:
+    return sphere_views()
+
+
+@pytest.fixture(scope="module")
+def trained(views):
+    return train_field(views, unit_from_world(), FieldParams(preset="quick"), progress=False)
+
+
+def small_params(**kw) -> FieldParams:
+    base = {"preset": "quick", "steps": 30, "samples_per_step": 2048, "max_rays_per_step": 256,
+            "occupancy_warmup_steps": 8, "occupancy_update_every": 8, "level_every": 8,
+            "lr_warmup_steps": 5, "log_every": 5, "hull_init_steps": 10}  # fmt: skip
+    return FieldParams(**{**base, **kw})
+
+
+def loose_hull(r: int = 32) -> np.ndarray:
+    """A box around the sphere in unit coordinates (bool [r, r, r]), as a hull would be."""
+    c = (np.arange(r) + 0.5) * 2 / r - 1
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    return (np.abs(x) < 0.75) & (np.abs(y) < 0.75) & (np.abs(z) < 0.75)
+
+
+def randomised(cfg: FieldConfig, seed: int = 0) -> NeuSField:
+    """A model with non-trivial weights everywhere (init switches the hash features off)."""
+    torch.manual_seed(seed)
+    m = NeuSField(cfg)
+    with torch.no_grad():
+        m.encoding.table.normal_(0, 0.1)
+        for lin in m.sdf_layers:
+            lin.weight.normal_(0, 0.3)
+    return m
+
+
+# ---------------------------------------------------------------- encoding
+def grid_mixed() -> HashGrid:
+    g = HashGrid(n_levels=5, features_per_level=2, log2_table_size=10, base_resolution=4,
+                 max_resolution=96)  # fmt: skip
+    assert g.dense[0] and not g.dense[-1]  # both storage kinds are exercised
+    with torch.no_grad():
+        g.table.uniform_(-1, 1)
+    return g
+
+
+def test_encoding_matches_reference():
+    g = grid_mixed()
+    x = torch.rand(700, 3, generator=torch.Generator().manual_seed(1)) * 2.2 - 1.1  # some outside
+    w = torch.randn(700, g.out_dim)
+    ref = encode_reference(g, x)
+    grads = []
+    for name, fn in [("ref", lambda: ref), ("fast", lambda: g.encode(x.t())[0].t()),
+                     ("autograd", lambda: g(x)), ("naive", lambda: g(x, gather="naive"))]:
+        g.table.grad = None
+        out = fn() if name != "ref" else encode_reference(g, x)
+        torch.testing.assert_close(out, ref, atol=1e-6, rtol=0)
+        (out * w).sum().backward()
+        grads.append(g.table.grad.clone())
+    for other in grads[1:]:
+        torch.testing.assert_close(other, grads[0], atol=1e-5, rtol=1e-5)
+
+
+def test_progressive_levels_skip_compute():
+    g = grid_mixed()
+    x = torch.rand(50, 3) * 2 - 1
+    full = g(x)
+    g.set_active_levels(2)
+    feat, (c, *_rest) = g.encode(x.t())
+    assert feat.shape == (2 * g.n_features, 50) and c.shape[0] == 2  # only 2 levels gathered
+    torch.testing.assert_close(feat.t(), full[:, : 2 * g.n_features])
+
+
+def test_masked_levels_equal_skipped_levels():
+    """The fixed-shape variant (for torch.compile) computes what skipping levels does."""
+    m = randomised(replace(PRESETS["quick"], n_levels=5))
+    x = torch.rand(300, 3) * 1.6 - 0.8
+    d = torch.nn.functional.normalize(torch.randn(300, 3), dim=-1)
+    outs = []
+    for masked in (False, True):
+        m.use_masked_levels(masked)
+        m.set_active_levels(3)
+        m.zero_grad()
+        sdf, grad, rgb = m(x, d)
+        (sdf.sum() + grad.square().sum() + rgb.sum()).backward()
+        outs.append([sdf, grad, rgb, m.encoding.table.grad.clone()])
+    for a, b in zip(*outs, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+# ---------------------------------------------------------------- hand gradient
+def assert_rel(a: torch.Tensor, b: torch.Tensor, tol: float = 1e-4) -> None:
+    rel = float((a.detach() - b.detach()).norm() / b.detach().norm().clamp(min=1e-12))
+    assert rel < tol, rel
+
+
+@pytest.mark.parametrize("activation", ["softplus", "relu"])
+def test_hand_gradient_matches_autograd(activation):
+    cfg = replace(PRESETS["quick"], activation=activation, hidden_layers=2, n_levels=5,
+                  log2_table_size=12, max_resolution=96)  # fmt: skip
+    m = randomised(cfg)
+    assert any(m.encoding.dense) and not all(m.encoding.dense)
+    x = torch.rand(800, 3, generator=torch.Generator().manual_seed(2)) * 1.8 - 0.9
+    sdf, grad, geo = m.sdf_grad(x)
+    sdf_r, grad_r, geo_r = m.sdf_grad_autograd(x)
+    torch.testing.assert_close(sdf, sdf_r)
+    torch.testing.assert_close(geo, geo_r)
+    assert_rel(grad, grad_r)
+    # the eikonal loss's parameter gradients agree too (first vs double backward)
+    def param_grads(fn):
+        m.zero_grad()
+        _, gr, _ = fn(x)
+        ((gr.norm(dim=-1) - 1) ** 2).mean().backward()
+        return torch.cat([torch.zeros_like(p).flatten() if p.grad is None else p.grad.flatten()
+                          for p in m.parameters()])  # fmt: skip
+
+    assert_rel(param_grads(m.sdf_grad), param_grads(m.sdf_grad_autograd))
+
+
+def test_hand_gradient_after_training(trained):
+    m = trained.model
+    x = torch.rand(600, 3, generator=torch.Generator().manual_seed(3)) * 1.4 - 0.7
+    assert_rel(m.sdf_grad(x)[1], m.sdf_grad_autograd(x)[1])
+
+
+# ---------------------------------------------------------------- rendering pieces
+def test_composite_matches_loop():
+    gen = torch.Generator().manual_seed(4)
+    ray = torch.sort(torch.randint(0, 7, (60,), generator=gen)).values
+    alpha = torch.rand(60, generator=gen)
+    w = composite(alpha, ray, 9)
+    for r in range(9):
+        a = alpha[ray == r]
+        t = torch.cumprod(torch.cat([torch.ones(1), 1 - a[:-1] + 1e-7]), 0)
+        torch.testing.assert_close(w[ray == r], a * t, atol=1e-6, rtol=1e-5)
+
+
+def test_sphere_bounds_and_march():
+    o = torch.tensor([[0.0, 0.0, -3.0], [0.0, 2.0, -3.0]])
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    near, far = sphere_bounds(o, d)
+    torch.testing.assert_close(near, torch.tensor([2.0, 0.0]))
+    torch.testing.assert_close(far, torch.tensor([4.0, 0.0]))
+    occ = np.zeros((8, 8, 8), bool)
+    occ[:, :, 4:] = True  # z >= 0 only
+    grid = OccupancyGrid(8, occ, dilate=0, device="cpu")
+    s = march(o, d, grid, 64, torch.zeros(2))
+    assert (s.ray == 0).all() and s.t.min() >= 3.0 - 1e-6 and s.t.max() <= 4.0
+    assert s.ray.numel() == 32  # half the chord of length 2 at spacing 2 / 64
+
+
+def test_rays_with_distortion_reproject():
+    intr = Intrinsics(64, 48, 60.0, 62.0, 31.2, 24.1, k1=-0.12, k2=0.03, p1=1e-3)
+    cfw = look_at_cam_from_world(np.array([0.3, -0.2, 0.25]), np.zeros(3))
+    img = np.zeros((48, 64, 3), np.uint8)
+    uf = unit_from_world()
+    vs = ViewSet([TrainView("a", img, None, intr, cfw)], uf, torch.device("cpu"))
+    pix = torch.tensor([0, 5, 64 * 20 + 33, 64 * 48 - 1])
+    r = vs.rays(pix)
+    u, v = (pix % 64).numpy(), (pix // 64).numpy()
+    o_np, d_np = camera_rays(intr, uf @ np.linalg.inv(cfw), u, v)
+    np.testing.assert_allclose(r["dirs"].numpy(), d_np, atol=1e-5)
+    # a point on each ray projects back onto its pixel
+    p_unit = o_np + 0.7 * d_np
+    p_world = (p_unit - uf[:3, 3]) @ np.linalg.inv(uf[:3, :3]).T
+    rvec, _ = cv2.Rodrigues(cfw[:3, :3])
+    uv, _ = cv2.projectPoints(p_world, rvec, cfw[:3, 3], intr.K, intr.dist)
+    np.testing.assert_allclose(uv.reshape(-1, 2), np.stack([u, v], -1), atol=1e-3)
+
+
+def test_hull_init_fits_hull_shape():
+    """The warm start puts the SDF's zero level on the hull (a flat box, far from the
+    geometric init's sphere)."""
+    r = 32
+    c = (np.arange(r) + 0.5) * 2 / r - 1
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    occ = (np.abs(x) < 0.6) & (np.abs(y) < 0.4) & (np.abs(z) < 0.15)
+    torch.manual_seed(0)
+    m = NeuSField(PRESETS["quick"])
+    m.set_active_levels(3)
+    err = fit_to_hull(m, torch.from_numpy(occ), 120, 2048, 1e-2, torch.Generator().manual_seed(0))
+    assert err < 0.03
+    t = torch.linspace(0, 0.95, 96)
+    for axis, half in ((0, 0.6), (1, 0.4), (2, 0.15)):
+        p = torch.zeros(96, 3)
+        p[:, axis] = t
+        with torch.no_grad():
+            d = m.sdf(p)
+        assert d[0] < 0 and d[-1] > 0
+        crossing = float(t[int(torch.nonzero(d > 0)[0])])
+        assert abs(crossing - half) < 0.05, (axis, crossing)
+
+
+# ---------------------------------------------------------------- training loop
+def test_resume_after_kill_gives_identical_weights(views):
+    cfg = small_params()
+    kw = {"occupancy_init": loose_hull(), "progress": False}  # covers the hull warm start too
+    full = train_field(views, unit_from_world(), cfg, **kw)
+
+    class Killed(Exception):
+        pass
+
+    saved = {}
+
+    def kill_at_checkpoint(state):
+        buf = io.BytesIO()
+        torch.save(state, buf)  # as the stage does
+        saved["bytes"] = buf.getvalue()
+        raise Killed
+
+    with pytest.raises(Killed):
+        train_field(views, unit_from_world(), cfg, checkpoint_every=13,
+                    on_checkpoint=kill_at_checkpoint, **kw)  # fmt: skip
+    state = torch.load(io.BytesIO(saved["bytes"]), weights_only=False)
+    assert state["step"] == 13
+    resumed = train_field(views, unit_from_world(), cfg, resume=state, **kw)
+    a, b = full.model.state_dict(), resumed.model.state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert [r["loss"] for r in full.log] == [r["loss"] for r in resumed.log]
+    assert torch.equal(full.occupancy.occ, resumed.occupancy.occ)
+    assert np.isfinite(full.state["hull_fit_abs_err"])
+
+
+def test_deterministic_with_seed(views):
+    runs = [train_field(views, unit_from_world(), small_params(steps=12, seed=s), progress=False)
+            for s in (5, 5, 6)]  # fmt: skip
+    p = [torch.cat([t.flatten() for t in r.model.state_dict().values()]) for r in runs]
+    assert torch.equal(p[0], p[1])
+    assert not torch.equal(p[0], p[2])
+
+
+def test_nan_loss_stops_with_clear_error(views):
+    with pytest.raises(ReconstructionError, match="loss became"):
+        train_field(views, unit_from_world(), small_params(lr=1e30, lr_warmup_steps=0),
+                    progress=False)  # fmt: skip
+
+
+def test_presets_and_overrides():
+    assert set(OVERRIDABLE) == set(FieldParams.model_fields) - {"preset", "device", "seed"}
+    gpu = PRESETS["gpu"]
+    assert (gpu.n_levels, gpu.log2_table_size, gpu.samples_per_step) == (16, 19, 2**18)
+    cfg = resolve_preset(FieldParams(preset="quick", steps=7, compile=False))
+    assert cfg.steps == 7 and cfg.n_levels == PRESETS["quick"].n_levels
+
+
+# ---------------------------------------------------------------- learns a sphere
+def extract_radius_m(model: NeuSField, n: int = 96) -> np.ndarray:
+    """Distances (metres) from the true centre of the largest marching-cubes component."""
+    import open3d as o3d
+    from skimage.measure import marching_cubes
+
+    g = torch.linspace(-1, 1, n)
+    x = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    with torch.no_grad():
+        sdf = torch.cat([model.sdf(c) for c in x.split(2**16)]).numpy()
+    sdf = np.where(np.linalg.norm(x.numpy(), axis=1) < 0.98, sdf, 1.0).reshape(n, n, n)
+    verts, faces, _, _ = marching_cubes(sdf, 0.0, spacing=(2 / (n - 1),) * 3)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts - 1.0),
+                                     o3d.utility.Vector3iVector(faces))  # fmt: skip
+    tri, counts, _ = mesh.cluster_connected_triangles()
+    big = np.asarray(tri) == int(np.argmax(np.asarray(counts)))
+    v = verts[np.unique(faces[big])] - 1.0  # unit coordinates
+    uf = unit_from_world()
+    world = (v - uf[:3, 3]) / uf[0, 0]
+    return np.linalg.norm(world - CENTER, axis=1)
+
+
+def test_field_learns_sphere(trained):
+    r = extract_radius_m(trained.model)
+    assert abs(np.median(r) / RADIUS - 1) < 0.02, np.median(r)
+    assert np.percentile(np.abs(r / RADIUS - 1), 90) < 0.05
+    assert trained.log[-1]["psnr"] > 20
+
+
+@pytest.mark.slow
+def test_compiled_matches_eager():
+    """torch.compile (optional) gives the eager outputs and gradients; slow: it compiles."""
+    m = randomised(replace(PRESETS["quick"], n_levels=4))
+    m.use_masked_levels()
+    m.set_active_levels(3)
+    x = torch.rand(512, 3) * 1.6 - 0.8
+    d = torch.nn.functional.normalize(torch.randn(512, 3), dim=-1)
+    outs = []
+    for fn in (m, torch.compile(m, dynamic=False)):
+        m.zero_grad()
+        sdf, grad, rgb = fn(x, d)
+        (sdf.sum() + grad.square().sum() + rgb.sum()).backward()
+        outs.append([sdf, grad, rgb, m.encoding.table.grad.clone()])
+    for a, b in zip(*outs, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)

@@ -1,0 +1,174 @@
+"""Mesh extraction from SDF fields: analytic shapes (exact answers) and a trained field.
+
+The analytic fields (pipeline/field/analytic.py) are real SDFs with the NeuSField
+methods, so extraction is checked against closed-form radius, extents, normals and
+colours; a similarity ``unit_from_world`` with rotation checks the way back to metres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.errors import ReconstructionError
+from pipeline.field.analytic import BoxField, SphereField, position_color, view_color
+from pipeline.field.bounds import object_bounds
+from pipeline.field.extract import extract_mesh, extraction_grid, mesh_stats, occupied_box
+from pipeline.field.train import train_field
+from pipeline.geometry import (
+    invert_similarity,
+    make_transform,
+    rotation_from_axis_angle,
+    transform_points,
+)
+from pipeline.io.capture import read_ground_truth
+from pipeline.params import BoundsParams, FieldParams
+from pipeline.render.compare import (
+    face_normals,
+    surface_colors,
+    surface_samples,
+    visible_from_cameras,
+    winding_sign,
+)
+from stages.field import load_views
+from tests._gt_workspace import build_workspace
+from tests._shared import REPO
+
+ROT = rotation_from_axis_angle([1.0, 2.0, 0.5], 0.7)
+# unit = 8 * R world + t: a 12.5 cm unit sphere somewhere in the world
+UNIT_FROM_WORLD = make_transform(ROT, [0.3, -0.8, 1.1], 8.0)
+
+
+def _to_world(p_unit) -> np.ndarray:
+    return transform_points(invert_similarity(UNIT_FROM_WORLD), np.atleast_2d(p_unit))
+
+
+def test_sphere_radius_normals_and_watertight():
+    centre_unit = np.array([0.1, -0.05, 0.2])
+    field = SphereField(0.5, centre_unit)
+    mesh = extract_mesh(field, UNIT_FROM_WORLD, 64)
+    c = _to_world(centre_unit)[0]
+    r_true = 0.5 / 8.0
+    r = np.linalg.norm(mesh.vertices_m - c, axis=1)
+    assert np.abs(r - r_true).max() < 0.05 * mesh.voxel_m  # far inside a voxel
+    assert mesh.voxel_m < 2 * r_true / 25  # 64 samples over the unit cube
+    radial = (mesh.vertices_m - c) / r[:, None]
+    assert np.abs(mesh.normals - radial).max() < 1e-4  # world normals, rotation undone
+    stats = mesh_stats(mesh, self_intersection=True)
+    assert stats["watertight"] and stats["closed"] and stats["components_before"] == 1
+    # faces wind outward
+    v, f = mesh.vertices_m, mesh.faces
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    assert np.all(np.einsum("ij,ij->i", n, v[f].mean(1) - c) > 0)
+
+
+def test_box_extents_exact_to_a_voxel():
+    half = np.array([0.3, 0.45, 0.2])
+    field = BoxField(half, (0.05, 0.0, -0.1))
+    ident = make_transform(np.eye(3), [-0.05, 0.0, 0.1], 5.0)  # unit = 5 world + t
+    mesh = extract_mesh(field, ident, 80)
+    ext = mesh.vertices_m.max(0) - mesh.vertices_m.min(0)
+    np.testing.assert_allclose(ext, 2 * half / 5.0, atol=mesh.voxel_m)
+    centre = (mesh.vertices_m.max(0) + mesh.vertices_m.min(0)) / 2
+    np.testing.assert_allclose(centre, [0.02, 0.0, -0.04], atol=mesh.voxel_m / 2)
+    assert mesh_stats(mesh, self_intersection=True)["watertight"]
+
+
+def test_largest_component_and_occupancy_region():
+    class TwoSpheres(SphereField):
+        def sdf(self, x):
+            big = torch.linalg.norm(x - torch.tensor([-0.4, 0.0, 0.0]), dim=-1) - 0.35
+            small = torch.linalg.norm(x - torch.tensor([0.5, 0.0, 0.0]), dim=-1) - 0.15
+            return torch.minimum(big, small)
+
+    field = TwoSpheres(0.0)
+    mesh = extract_mesh(field, UNIT_FROM_WORLD, 64)
+    assert mesh.n_components == 2
+    c_big = _to_world([-0.4, 0.0, 0.0])[0]
+    assert np.abs(np.linalg.norm(mesh.vertices_m - c_big, axis=1) - 0.35 / 8).max() < mesh.voxel_m
+    # occupancy around the small sphere only: a finer grid over just that region
+    occ = np.zeros((32, 32, 32), bool)
+    lo, hi = (
+        np.floor((np.array([0.3, -0.2, -0.2]) + 1) * 16),
+        np.ceil((np.array([0.7, 0.2, 0.2]) + 1) * 16),
+    )
+    occ[int(lo[0]):int(hi[0]), int(lo[1]):int(hi[1]), int(lo[2]):int(hi[2])] = True  # fmt: skip
+    small = extract_mesh(field, UNIT_FROM_WORLD, 64, occupancy=occ)
+    c_small = _to_world([0.5, 0.0, 0.0])[0]
+    d = np.linalg.norm(small.vertices_m - c_small, axis=1)
+    assert np.abs(d - 0.15 / 8).max() < small.voxel_m
+    assert small.voxel_m < mesh.voxel_m / 3
+
+
+def test_extraction_grid_covers_occupied_box():
+    occ = np.zeros((16, 16, 16), bool)
+    occ[4:9, 2:14, 7] = True
+    lo, hi = occupied_box(occ)
+    np.testing.assert_allclose(lo, [-0.5, -0.75, -0.125])
+    np.testing.assert_allclose(hi, [0.125, 0.75, 0.0])
+    g = extraction_grid(100, occ)
+    top = g.lo + (np.array(g.shape) - 1) * g.step
+    assert np.all(g.lo <= lo - g.step) and np.all(top >= hi + g.step)
+    assert max(g.shape) == 100
+    np.testing.assert_allclose(occupied_box(None)[0], -1)
+
+
+def test_colour_queries_opposite_normal_or_fixed_direction():
+    field = SphereField(0.5, color_fn=view_color)  # colour = 0.5 + 0.5 view_dir (unit frame)
+    mesh = extract_mesh(field, UNIT_FROM_WORLD, 40, color="opposite_normal")
+    n_unit = mesh.normals @ ROT.T  # world -> unit directions
+    np.testing.assert_allclose(mesh.colors, 0.5 - 0.5 * n_unit, atol=1e-5)
+    d_world = np.array([0.0, 0.0, -1.0])
+    fixed = extract_mesh(field, UNIT_FROM_WORLD, 40, color="fixed_dir", fixed_dir=d_world)
+    np.testing.assert_allclose(
+        fixed.colors, np.broadcast_to(0.5 + 0.5 * ROT @ d_world, fixed.colors.shape), atol=1e-6
+    )
+    pos = extract_mesh(SphereField(0.5), UNIT_FROM_WORLD, 40)
+    x_unit = torch.from_numpy(transform_points(UNIT_FROM_WORLD, pos.vertices_m)).float()
+    expected = position_color(x_unit, x_unit, x_unit).numpy()
+    np.testing.assert_allclose(pos.colors, expected, atol=1e-5)
+
+
+def test_no_surface_is_an_error():
+    with pytest.raises(ReconstructionError, match="no surface"):
+        extract_mesh(SphereField(3.0), UNIT_FROM_WORLD, 24)  # all inside: clipped sphere ...
+    with pytest.raises(ReconstructionError, match="no surface"):
+        extract_mesh(SphereField(0.5, (5.0, 0, 0)), UNIT_FROM_WORLD, 24)  # all outside
+
+
+# --- a trained field: the paper's colour query against a fixed direction ---------------------
+@pytest.fixture(scope="module")
+def trained_demo(tmp_path_factory):
+    path = REPO / "data" / "capture" / "ground_truth.json"
+    if not path.exists():
+        pytest.skip("demo capture data/capture absent")
+    torch.set_flush_denormal(True)  # as the stage does
+    gt = read_ground_truth(path)
+    ws = build_workspace(gt, "upright", tmp_path_factory.mktemp("colour"), max_side_px=320)
+    views, cams, _ = load_views(*(ws.inputs[k] for k in ("frames", "sfm", "marker", "masks")))
+    b = object_bounds([v.mask for v in views], cams.intrinsics, cams.cam_from_world,
+                      BoundsParams(), board_frame=True, occupancy_resolution=32)  # fmt: skip
+    res = train_field(views, b.unit_from_world, FieldParams(preset="quick", device="cpu"),
+                      occupancy_init=b.occupancy, progress=False)  # fmt: skip
+    return gt, cams, res.model, b
+
+
+@pytest.mark.slow
+def test_opposite_normal_colour_matches_texture_better_than_fixed_direction(trained_demo):
+    gt, cams, model, b = trained_demo
+    mesh = gt.object_mesh("upright")
+    pts, tri = surface_samples(mesh.vertices, mesh.triangles, 20000)
+    n = face_normals(mesh.vertices, mesh.triangles)[tri] * winding_sign(mesh)
+    seen = visible_from_cameras(pts, n, mesh.vertices, mesh.triangles, cams.intrinsics,
+                                cams.cam_from_world)  # fmt: skip
+    seen_tri = np.zeros(len(mesh.triangles), bool)
+    seen_tri[tri[seen]] = True
+    errors = {}
+    for method in ("opposite_normal", "fixed_dir"):  # fixed: straight down (NeuS2-style)
+        m = extract_mesh(model, b.unit_from_world, 128, occupancy=b.occupancy, color=method)
+        ref, dist, near_tri = surface_colors(mesh, m.vertices_m)  # what the frames show
+        use = (dist < 0.003) & seen_tri[near_tri]
+        assert use.sum() > 500
+        errors[method] = float(np.abs(m.colors[use] - ref[use]).mean())
+    assert errors["opposite_normal"] < 0.9 * errors["fixed_dir"], errors
