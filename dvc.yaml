@@ -38,6 +38,7 @@ stages:
         - stages/sfm.py
         - pipeline/sfm.py
         - pipeline/cameras.py
+        - pipeline/geometry.py
         - pipeline/io/cameras.py
         - pipeline/io/stage_inputs.py
       params:
@@ -101,13 +102,15 @@ stages:
         - pipeline/field/render.py
         - pipeline/field/train.py
         - pipeline/field/views.py
+        - pipeline/field/hull_init.py
         - pipeline/hull.py
         - pipeline/cameras.py
         - pipeline/geometry.py
-        - pipeline/synth/render.py
+        - pipeline/synth
         - pipeline/io/field.py
         - pipeline/io/masks.py
         - pipeline/io/stage_inputs.py
+        - pipeline/io/views.py
       params:
         - field
         - bounds
@@ -137,6 +140,9 @@ stages:
         - pipeline/field/encoding.py
         - pipeline/field/config.py
         - pipeline/io/field.py
+        - pipeline/io/stage_inputs.py
+        - pipeline/cameras.py
+        - pipeline/geometry.py
       params:
         - partial_mesh
       outs:
@@ -166,7 +172,7 @@ stages:
         - pipeline/io/stage_inputs.py
         - pipeline/cameras.py
         - pipeline/geometry.py
-        - pipeline/synth/render.py
+        - pipeline/synth
       params:
         - mask
         - videos.${key}.mask_box
@@ -175,3 +181,291 @@ stages:
       metrics:
         - data/metrics/mask/${key}.json:
             cache: false
+
+  # ---- fan-in: every video's outputs -> one complete mesh in the reference frame ----
+  scale:
+    cmd: >-
+      python -m stages.scale --params params.yaml
+      --in-markers data/markers
+      --out-scale data/fused/scale.json
+    deps:
+      - data/markers
+      - stages/scale.py
+      - pipeline/scale.py
+      - pipeline/io/stage_inputs.py
+      - pipeline/cameras.py
+      - pipeline/geometry.py
+    params:
+      - scale
+      - videos
+    outs:
+      - data/fused/scale.json
+
+  register:
+    cmd: >-
+      python -m stages.register --params params.yaml
+      --in-partial data/partial
+      --in-masks data/masks
+      --in-frames data/frames
+      --in-sfm data/sfm
+      --in-markers data/markers
+      --in-scale data/fused/scale.json
+      --out-register data/register/transforms.json
+      --out-metrics data/metrics/register.json
+    deps:
+      - data/partial
+      - data/masks
+      - data/frames
+      - data/sfm
+      - data/markers
+      - data/fused/scale.json
+      - stages/register.py
+      - pipeline/register
+      - pipeline/scale.py
+      - pipeline/hull.py
+      - pipeline/geometry.py
+      - pipeline/cameras.py
+      - pipeline/synth
+      - pipeline/io/field.py
+      - pipeline/io/masks.py
+      - pipeline/io/stage_inputs.py
+    params:
+      - register
+    outs:
+      - data/register/transforms.json
+    metrics:
+      - data/metrics/register.json:
+          cache: false
+
+  joint_field:
+    cmd: >-
+      python -m stages.joint_field --params params.yaml
+      --in-frames data/frames
+      --in-sfm data/sfm
+      --in-markers data/markers
+      --in-masks data/masks
+      --in-register data/register/transforms.json
+      --in-fields data/fields
+      --out-field data/joint
+      --out-log data/plots/joint_field.csv
+      --out-metrics data/metrics/joint_field.json
+    deps:
+      - data/frames
+      - data/sfm
+      - data/markers
+      - data/masks
+      - data/fields
+      - data/register/transforms.json
+      - stages/joint_field.py
+      - stages/field.py
+      - pipeline/field
+      - pipeline/hull.py
+      - pipeline/cameras.py
+      - pipeline/geometry.py
+      - pipeline/synth
+      - pipeline/io/fanin.py
+      - pipeline/io/field.py
+      - pipeline/io/masks.py
+      - pipeline/io/stage_inputs.py
+      - pipeline/io/views.py
+    params:
+      - joint_field
+      - bounds
+    outs:
+      - data/joint
+    plots:
+      - data/plots/joint_field.csv:
+          x: step
+          cache: false
+    metrics:
+      - data/metrics/joint_field.json:
+          cache: false
+
+  mesh:
+    cmd: >-
+      python -m stages.mesh --params params.yaml
+      --in-field data/joint
+      --in-sfm data/sfm
+      --in-markers data/markers
+      --in-register data/register/transforms.json
+      --in-scale data/fused/scale.json
+      --out-mesh data/out/mesh.ply
+      --out-coverage data/out/coverage.npy
+      --out-dimensions data/out/dimensions.json
+      --out-metrics data/metrics/mesh.json
+    deps:
+      - data/joint
+      - data/sfm
+      - data/markers
+      - data/register/transforms.json
+      - data/fused/scale.json
+      - stages/mesh.py
+      - stages/partial_mesh.py
+      - pipeline/dimensions.py
+      - pipeline/field
+      - pipeline/render/compare.py
+      - pipeline/hull.py
+      - pipeline/cameras.py
+      - pipeline/geometry.py
+      - pipeline/synth
+      - pipeline/io/fanin.py
+      - pipeline/io/field.py
+      - pipeline/io/masks.py
+      - pipeline/io/stage_inputs.py
+      - pipeline/io/views.py
+    params:
+      - mesh
+    outs:
+      - data/out/mesh.ply
+      - data/out/coverage.npy
+      - data/out/dimensions.json
+    metrics:
+      - data/metrics/mesh.json:
+          cache: false
+
+  decimate:
+    cmd: >-
+      python -m stages.decimate --params params.yaml
+      --in-mesh data/out/mesh.ply
+      --out-mesh data/decimated/mesh.ply
+      --out-metrics data/metrics/decimate.json
+    deps:
+      - data/out/mesh.ply
+      - stages/decimate.py
+      - pipeline/mesh
+      - pipeline/io/field.py
+      - pipeline/io/stage_inputs.py
+      - pipeline/cameras.py
+      - pipeline/geometry.py
+    params:
+      - decimate
+    outs:
+      - data/decimated/mesh.ply
+    metrics:
+      - data/metrics/decimate.json:
+          cache: false
+
+  texture:
+    cmd: >-
+      python -m stages.texture --params params.yaml
+      --in-mesh data/decimated/mesh.ply
+      --in-field data/joint
+      --in-frames data/frames
+      --in-sfm data/sfm
+      --in-markers data/markers
+      --in-masks data/masks
+      --in-register data/register/transforms.json
+      --out-textured data/out/textured
+      --out-metrics data/metrics/texture.json
+    deps:
+      - data/decimated/mesh.ply
+      - data/joint
+      - data/frames
+      - data/sfm
+      - data/markers
+      - data/masks
+      - data/register/transforms.json
+      - stages/texture.py
+      - pipeline/texture
+      - pipeline/mesh
+      - pipeline/cameras.py
+      - pipeline/geometry.py
+      - pipeline/io/masks.py
+      - pipeline/io/stage_inputs.py
+      - pipeline/io/export.py
+      - pipeline/io/mesh.py
+      - pipeline/io/fanin.py
+      - pipeline/io/views.py
+      - pipeline/io/field.py
+      - pipeline/field
+      - pipeline/hull.py
+      - pipeline/render
+      - pipeline/synth
+    params:
+      - texture
+    outs:
+      - data/out/textured
+    metrics:
+      - data/metrics/texture.json:
+          cache: false
+
+  # ---- evaluation and the user's report (issue 6) ----
+  evaluate:
+    cmd: >-
+      python -m stages.evaluate --params params.yaml
+      --in-textured data/out/textured
+      --in-mesh data/out/mesh.ply
+      --in-frames data/frames
+      --in-sfm data/sfm
+      --in-markers data/markers
+      --in-masks data/masks
+      --in-register data/register/transforms.json
+      --out-metrics data/eval/metrics.json
+      --out-csv data/eval/frames.csv
+      --out-images data/eval/side_by_side
+    deps:
+      - data/out/textured
+      - data/out/mesh.ply
+      - data/frames
+      - data/sfm
+      - data/markers
+      - data/masks
+      - data/register/transforms.json
+      - stages/evaluate.py
+      - pipeline/evaluate.py
+      - pipeline/dimensions.py
+      - pipeline/render
+      - pipeline/synth
+      - pipeline/field/views.py
+      - pipeline/cameras.py
+      - pipeline/geometry.py
+      - pipeline/hull.py
+      - pipeline/io/capture.py
+      - pipeline/io/fanin.py
+      - pipeline/io/field.py
+      - pipeline/io/masks.py
+      - pipeline/io/mesh.py
+      - pipeline/io/stage_inputs.py
+      - pipeline/io/views.py
+    params:
+      - eval
+      - videos
+    outs:
+      - data/eval/side_by_side
+    metrics:
+      - data/eval/metrics.json:
+          cache: false
+    plots:
+      - data/eval/frames.csv:
+          x: index
+          y: textured_masked_psnr
+          cache: false
+
+  report:
+    cmd: >-
+      python -m stages.report --params params.yaml
+      --in-textured data/out/textured
+      --in-eval data/eval/metrics.json
+      --in-dimensions data/out/dimensions.json
+      --in-scale data/fused/scale.json
+      --in-register data/register/transforms.json
+      --in-mesh_metrics data/metrics/mesh.json
+      --in-masks data/masks
+      --in-viewer pipeline/assets/model-viewer/model-viewer-umd.min.js
+      --out-report data/out/report.html
+    deps:
+      - data/out/textured
+      - data/eval/metrics.json
+      - data/out/dimensions.json
+      - data/fused/scale.json
+      - data/register/transforms.json
+      - data/metrics/mesh.json
+      - data/masks
+      - pipeline/assets/model-viewer
+      - stages/report.py
+      - pipeline/report.py
+      - pipeline/io/stage_inputs.py
+      - pipeline/cameras.py
+      - pipeline/geometry.py
+    outs:
+      - data/out/report.html

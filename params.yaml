@@ -94,6 +94,7 @@ mask:
 # may be added here; an absent key takes the preset's value.
 field:
   preset: quick       # quick (tests, previews; the per-video default) | default (CPU, ~15 min) | gpu
+  steps: 1500         # per-video fields only serve registration: ~40 s each on 2 CPU cores
   device: auto        # auto | cpu | cuda
   seed: 0
 
@@ -110,6 +111,7 @@ bounds:
   dilate_px: 2          # masks dilated before carving (conservative)
   margin: 0.1           # sphere radius = (1 + margin) x hull half diagonal
   max_views: 60         # carve with at most this many views
+  clip_table: true      # board frame: the object ends at the table (z = 0), mesh closed there
 
 # Per-video partial mesh from the field (own section: the final mesh's `mesh.*`
 # must not re-extract these).
@@ -118,6 +120,84 @@ partial_mesh:
   color: opposite_normal   # opposite_normal (paper) | fixed_dir (NeuS2-style baseline)
   fixed_dir: [0.0, 0.0, -1.0]  # world view direction for color: fixed_dir
   device: auto
+
+# Fan-in: one field on every registered video, in the reference video's board frame.
+joint_field:
+  preset: default     # most of the time budget goes here (quick for previews, gpu on CUDA)
+  device: auto
+  seed: 0
+  warm_start: true    # from the reference video's field when it has the same preset
+
+# The final mesh from the joint field: `dvc exp run -S mesh.resolution=384` re-extracts only.
+mesh:
+  resolution: 256          # marching-cubes samples along the longest side of the region
+  color: opposite_normal   # opposite_normal (paper) | fixed_dir
+  fixed_dir: [0.0, 0.0, -1.0]
+  coverage_views: 2        # seen by fewer frames: reported as unobserved surface
+  device: auto
+
+# The mesh for export: fast-simplification, kept closed (gentler retries if needed) and metric.
+decimate:
+  target_faces: 20000
+  ratio: null              # fraction of the faces to keep; when set, used instead of target_faces
+
+# UV atlas (xatlas) of the decimated mesh and its texture (data/out/textured: OBJ+MTL+PNG, GLB).
+texture:
+  size: 2048               # texels per side
+  method: auto             # field (colour MLP along -normal, the paper) | frames (best views
+                           # blended; keeps label text readable) | auto = frames
+  padding_px: 4            # gutter between charts, filled by growing the charts
+  max_views: 48            # frames method: at most this many frames over all videos
+  blend_views: 3           # frames method: best unoccluded views blended per texel
+  min_cos: 0.2             # frames method: no views more grazing than this
+  mask_erode_px: 2         # frames method: silhouette pixels are not used
+  visibility_tol_m: 0.001  # frames method: ray-cast depth test tolerance
+  field_project_steps: 1   # field method: Newton steps onto the field's zero level
+  eval_views: 8            # frames rerendered for the metrics (0: none)
+  device: auto
+
+# Stage `evaluate` (pipeline/evaluate.py documents the protocol): the textured OBJ and the
+# full mesh rerendered at frames drawn from all videos, MAE / RMSE / PSNR vs the frames.
+eval:
+  frames: 20               # frames drawn over all videos (the paper's 20)
+  seed: 0
+  max_border_frac: 0.02    # skip frames whose mask covers more of the image border
+  ground_truth: auto       # auto: ground_truth.json beside the reference video | a path | null
+  gt_samples: 100000       # surface samples per mesh for Chamfer / completeness
+  within_m: 0.002          # completeness = share of the GT surface this close to the mesh
+  heat_max: 0.25           # side-by-side heat maps: this absolute error is the top colour
+  jpeg_quality: 90
+
+# Fan-in stage `scale`: per-video marker scales; the reference video's board frame is the
+# output frame (z up, metres).
+scale:
+  reference: null     # video id; null = the first video above
+
+# Fan-in stage `register`: every partial mesh onto the reference's (pipeline/register).
+# Automatic: FPFH + RANSAC hypotheses, point-to-plane ICP, each validated by silhouette IoU
+# against the masks. Manual: points: {VIDEO: [{ref: [x, y, z], video: [x, y, z]}, ...]}
+# (>= 3 pairs, metres, each in its video's board frame; `neuralmeshing pick-points VIDEO`).
+register:
+  points: {}
+  min_iou: 0.9                 # mean silhouette IoU below this = "registration failed" error
+  iou_tie: 0.02                # IoUs this close tie: colour agreement, then ICP fitness decide
+  max_scale_disagreement: 0.02 # |scale_ratio - 1| above = error (beyond 3 sigma: a warning)
+  table_cut_m: 0.002           # ignore the flat table cut below this z
+  n_points: 30000              # surface samples per partial mesh
+  voxel_fractions: [0.02, 0.03, 0.045]  # RANSAC voxel sizes / mesh diagonal
+  seeds: [0, 1, 2]             # RANSAC runs per voxel size
+  ransac_iterations: 20000
+  max_hypotheses: 3            # distinct ICP results kept (best fitness), before the turns
+  symmetry_variants: true      # also try 180 deg turns about the principal axes
+  table_contact: true          # after ICP, rest each object on the other video's table
+  icp_voxel_fraction: 0.01     # ICP cloud voxel / diagonal
+  icp_distance_fractions: [0.08, 0.03, 0.01]  # ICP passes' max distances / diagonal
+  icp_max_iterations: 60
+  n_views: 8                   # frames per video scored by silhouette IoU
+  render_max_side_px: 160      # those frames downscaled to this
+  photo_max_side_px: 320       # the frames' photo-consistency decides symmetric fits (0: off)
+  silhouette_refine: true      # shift each fit to the best silhouette IoU after ICP
+  seed: 0
 
 # `neuralmeshing synth` (not a DVC stage): how data/capture was generated.
 synth:

@@ -1,7 +1,7 @@
 """Mask stage speed and accuracy: geometric method on synthetic captures, box mode on DTU.
 
-    python benchmarks/bench_mask.py                  # demo capture (procedural box), both videos
-    python benchmarks/bench_mask.py --hope --dtu     # + HOPE soup can capture, + DTU scan 37
+    python benchmarks/bench_mask.py            # demo capture + HOPE soup can + DTU (if present)
+    python benchmarks/bench_mask.py --quick    # demo capture (procedural box) only
 
 Each capture goes through frames -> sfm -> marker first (untimed, in a temporary folder);
 then the mask method is timed on its own (segment_video: what the stage spends beyond
@@ -91,8 +91,7 @@ def bench_dtu(width_px: int, step: int) -> dict | None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--videos", default="upright,flipped")
-    ap.add_argument("--hope", action="store_true", help="also a HOPE soup can capture")
-    ap.add_argument("--dtu", action="store_true", help="also DTU scan 37 in box mode")
+    ap.add_argument("--quick", action="store_true", help="demo capture only (no HOPE, no DTU)")
     ap.add_argument("--dtu-width", type=int, default=800)
     ap.add_argument("--n-jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "mask.json")
@@ -107,13 +106,13 @@ def main(argv: list[str] | None = None) -> int:
         demo = bench_capture(REPO / "data/capture", tmp / "demo", videos, p)
         report["results"]["demo_procedural_box"] = demo
         mesh = (shared_data() or Path("/nonexistent")) / "meshes/hope_alphabet_soup/textured.obj"
-        if args.hope and mesh.exists():
+        if not args.quick and mesh.exists():
             synth = SynthParams(object=str(mesh), object_scale=0.01, object_up="+y",
                                 duration_s=5.0, placements=videos)  # fmt: skip
             write_capture(synth, MarkerParams().board, tmp / "hope", progress=False)
             report["results"]["hope_alphabet_soup"] = bench_capture(tmp / "hope", tmp / "hw",
                                                                     videos, p)  # fmt: skip
-    if args.dtu:
+    if not args.quick:
         report["results"]["dtu_scan37_box"] = bench_dtu(args.dtu_width, 1)
     report["machine"] = {"cpus": os.cpu_count(), "load_avg_before": load_before,
                          "load_avg_after": list(os.getloadavg())}  # fmt: skip

@@ -4,6 +4,7 @@
     neuralmeshing demo                 # make the demo capture if missing, then dvc repro
     neuralmeshing check-params         # validate params.yaml
     neuralmeshing select-box VIDEO     # draw the object's box in a frame (mask method box)
+    neuralmeshing pick-points VIDEO    # matching points for manual registration
 """
 
 from __future__ import annotations
@@ -94,6 +95,19 @@ def cmd_select_box(args: argparse.Namespace) -> None:
           f"{list(box)}}} (use it with mask.method: box or sam2)")  # fmt: skip
 
 
+def cmd_pick_points(args: argparse.Namespace) -> None:
+    from pipeline.io.pick_points import pick_points
+
+    p = parse_params(_load_raw(args.params), "videos", "scale", source=str(args.params))
+    videos = list(p["videos"])
+    if args.video not in videos:
+        raise NeuralMeshingError(f"video {args.video!r} is not in {args.params} "
+                                 f"(videos: {', '.join(videos)})")  # fmt: skip
+    ref = p["scale"].reference or videos[0]
+    snippet = pick_points(args.partial_dir, ref, args.video)
+    print(f"add to {args.params} (merge with an existing register section):\n{snippet}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="neuralmeshing", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -115,6 +129,11 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--frames-dir", type=Path, default=None, help="default data/frames/VIDEO")
     b.add_argument("--box", default=None, metavar="X0,Y0,X1,Y1", help="set it without a window")
     b.set_defaults(fn=cmd_select_box)
+    k = sub.add_parser("pick-points", help="pick >= 3 matching points on two partial meshes "
+                       "(manual registration, register.points)")  # fmt: skip
+    k.add_argument("video", help="video id in params.yaml (not the reference)")
+    k.add_argument("--partial-dir", type=Path, default=Path("data/partial"))
+    k.set_defaults(fn=cmd_pick_points)
     args = ap.parse_args(argv)
     try:
         args.fn(args)

@@ -79,8 +79,11 @@ def project(
     return uv.reshape(-1, 2), depth
 
 
-def _in_image(uv: np.ndarray, depth: np.ndarray, width: int, height: int) -> np.ndarray:
+def in_image(uv: np.ndarray, depth: np.ndarray, width: int, height: int) -> np.ndarray:
     """Pixel indices (col, row) and validity of projected points."""
+    # Points behind a distorted camera can project to inf/NaN: park them off the image.
+    uv = np.nan_to_num(uv, nan=-2.0, posinf=-2.0, neginf=-2.0)
+    uv = np.clip(uv, -2.0, 2.0 * max(width, height))
     # Pixel centres are at integer coordinates: round to the nearest pixel.
     col = np.floor(uv[:, 0] + 0.5).astype(np.int64)
     row = np.floor(uv[:, 1] + 0.5).astype(np.int64)
@@ -126,7 +129,7 @@ def carve(
         if kernel is not None:
             mask = cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
         uv, depth = project(centers, intr, cam_from_world[v])
-        pix, ok = _in_image(uv, depth, intr.width, intr.height)
+        pix, ok = in_image(uv, depth, intr.width, intr.height)
         inside = np.zeros(len(centers), bool)
         inside[ok] = mask[pix[ok, 1], pix[ok, 0]]
         seen += ok
@@ -164,7 +167,7 @@ def render_silhouette(
     if len(centers) == 0:
         return out.astype(bool)
     uv, depth = project(centers, intr, cam_from_world)
-    pix, ok = _in_image(uv, depth, intr.width, intr.height)
+    pix, ok = in_image(uv, depth, intr.width, intr.height)
     out[pix[ok, 1], pix[ok, 0]] = 1
     # A voxel covers about fx * voxel / depth pixels around its centre: dilating by
     # half of that fills the gaps between centres and reaches the voxels' faces.

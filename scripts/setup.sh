@@ -21,6 +21,19 @@ if [ "$(uname -s)" = Linux ] && ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.
   fi
 fi
 
+# The report's test opens data/out/report.html in headless Chromium (scripts/test.sh asks).
+if [ "${NM_SETUP_BROWSER:-0}" = 1 ] && ! command -v chromedriver >/dev/null; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "setup: installing chromium + chromium-driver (the report's browser test)"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+      chromium chromium-driver >/dev/null \
+      || echo "setup: chromium not installed; the report's browser test will skip" >&2
+  else
+    echo "setup: no chromium-driver; the report's browser test will skip" \
+         "(sudo apt-get install -y chromium chromium-driver)" >&2
+  fi
+fi
+
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 VPY=.venv/bin/python
 stamp=.venv/.nm-setup-$(cat pyproject.toml scripts/setup.sh | sha1sum | cut -c1-12)

@@ -29,20 +29,16 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
-from pipeline.cameras import CameraSet
-from pipeline.errors import InputError
 from pipeline.field.bounds import ObjectBounds, object_bounds
 from pipeline.field.config import config_dict, resolve_preset
 from pipeline.field.train import train_field
 from pipeline.field.views import TrainView
 from pipeline.io.atomic import atomic_file, write_json
 from pipeline.io.field import load_checkpoint, save_checkpoint, write_field
-from pipeline.io.masks import read_masks
-from pipeline.io.stage_inputs import read_cameras, read_frames, read_stage_json
+from pipeline.io.views import load_views
 from pipeline.params import BoundsParams, FieldParams, load_params
 from stages._common import run_stage, split_paths, stage_parser
 
@@ -53,44 +49,8 @@ DEFAULT_WORK = Path("data/work/field")
 CHECKPOINT = "checkpoint.pt"
 KEY_FILE = "key.json"
 CHECKPOINT_EVERY = 200
-MIN_VIEWS = 5
 CACHE_VERSION = 1  # bump when the meaning of a checkpoint changes
 log = logging.getLogger(__name__)
-
-
-def load_views(
-    frames_dir: Path, sfm_dir: Path, marker_path: Path, masks_dir: Path
-) -> tuple[list[TrainView], CameraSet, bool]:
-    """The training views (video order), their cameras in the output world, scaled?"""
-    _, kept = read_frames(frames_dir)
-    cams = read_cameras(sfm_dir)
-    marker = read_stage_json(marker_path, "marker")
-    _, masks = read_masks(masks_dir)
-    scaled = bool(marker.get("scaled", False))
-    world_from_sfm = np.asarray(marker.get("world_from_sfm", np.eye(4)), float)
-    cams = cams.transformed(world_from_sfm, units="m" if scaled else cams.units)
-    names = [f["name"] for f in kept if f["name"] in cams.names and f["name"] in masks]
-    if len(names) < MIN_VIEWS:
-        raise InputError(
-            f"only {len(names)} frames have both a camera and a usable mask (kept "
-            f"{len(kept)}, registered {len(cams)}, usable masks {len(masks)}); the field "
-            f"needs at least {MIN_VIEWS}: check the mask stage's manifest and contact sheet"
-        )
-    cams = cams.subset(names)
-    views = []
-    for i, name in enumerate(names):
-        bgr = cv2.imread(str(frames_dir / "images" / name), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise InputError(f"cannot read frame {frames_dir / 'images' / name}")
-        intr, mask = cams.intrinsics_of(i), masks[name]
-        if bgr.shape[:2] != (intr.height, intr.width) or mask.shape != bgr.shape[:2]:
-            raise InputError(
-                f"{name}: image {bgr.shape[1]}x{bgr.shape[0]}, mask {mask.shape[1]}x"
-                f"{mask.shape[0]}, camera {intr.width}x{intr.height} differ: rerun the stages"
-            )
-        views.append(TrainView(name, np.ascontiguousarray(bgr[..., ::-1]), mask, intr,
-                               cams.cam_from_world[i], video=""))  # fmt: skip
-    return views, cams, scaled
 
 
 def cache_key(views: list[TrainView], field: FieldParams, bounds: BoundsParams) -> str:
@@ -208,7 +168,8 @@ def main(
 
 
 def write_outputs(outputs, result, bounds: ObjectBounds, *, cfg_dict, field: FieldParams,
-                  views, scaled, video, key, resumed, times) -> None:  # fmt: skip
+                  views, scaled, video, key, resumed, times,
+                  extra_info: dict | None = None) -> None:  # fmt: skip
     rows = with_s_per_step(result.log)
     steps = int(rows[-1]["step"]) if rows else int(cfg_dict["steps"])
     final = {"loss": _final(rows, "loss"), "psnr": _final(rows, "psnr"),
@@ -225,12 +186,14 @@ def write_outputs(outputs, result, bounds: ObjectBounds, *, cfg_dict, field: Fie
         "final": final,
         "bounds": bounds.to_dict(),
         "cache_key": key,
+        **(extra_info or {}),
     }
     state = {
         "config": result.model.config_dict(),
         "model": {k: v.detach().cpu() for k, v in result.model.state_dict().items()},
         "unit_from_world": np.asarray(result.unit_from_world),
         "occupancy": bounds.occupancy,
+        "keep_plane_unit": bounds.keep_plane_unit,
     }
     metrics = {
         "video": video, "n_views": len(views), "steps": steps, **final,

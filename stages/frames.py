@@ -19,6 +19,9 @@ from pipeline.io.video import iter_frames, probe_fps
 from pipeline.params import FramesParams, load_params
 from stages._common import run_stage, split_paths, stage_parser
 
+INPUTS = ["video"]
+OUTPUTS = ["frames", "metrics"]
+
 
 def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video: str) -> None:
     fp: FramesParams = params["frames"]
@@ -81,7 +84,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    args = stage_parser(__doc__, ["video"], ["frames", "metrics"]).parse_args(argv)
+    args = stage_parser(__doc__, INPUTS, OUTPUTS).parse_args(argv)
     inputs, outputs = split_paths(args)
 
     def run() -> None:

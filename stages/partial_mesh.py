@@ -46,9 +46,10 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video:
     state, info = read_field(Path(inputs["field"]))
     model = NeuSField.from_state(state).to(pick_device(p.device)).eval()
     unit_from_world = np.asarray(info["unit_from_world"], float)
-    occupancy = state.get("occupancy")
+    occupancy, plane = state.get("occupancy"), state.get("keep_plane_unit")
     mesh = extract_mesh(model, unit_from_world, p.resolution,
                         occupancy=None if occupancy is None else np.asarray(occupancy, bool),
+                        keep_plane=None if plane is None else np.asarray(plane, float),
                         color=p.color, fixed_dir=np.asarray(p.fixed_dir, float))  # fmt: skip
     stats = mesh_stats(mesh)
     metrics = {"video": video, **stats, "units": info.get("units", "m"), "color": p.color,

@@ -35,6 +35,9 @@ from pipeline.params import load_params
 from pipeline.sfm import check_registration, registration_ratio, run_sfm
 from stages._common import run_stage, split_paths, stage_parser
 
+INPUTS = ["frames"]
+OUTPUTS = ["sfm", "metrics"]
+
 STAGE = "sfm"
 DEFAULT_WORK = Path("data/work/sfm")
 log = logging.getLogger(__name__)
@@ -107,7 +110,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video:
 
 
 def cli(argv: list[str] | None = None) -> int:
-    parser = stage_parser(__doc__.splitlines()[0], inputs=["frames"], outputs=["sfm", "metrics"])
+    parser = stage_parser(__doc__.splitlines()[0], inputs=INPUTS, outputs=OUTPUTS)
     parser.add_argument(
         "--work", type=Path, default=None, help=f"database cache (default {DEFAULT_WORK}/<video>)"
     )

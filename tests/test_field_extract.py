@@ -13,7 +13,7 @@ import torch
 
 from pipeline.errors import ReconstructionError
 from pipeline.field.analytic import BoxField, SphereField, position_color, view_color
-from pipeline.field.bounds import object_bounds
+from pipeline.field.bounds import cells_above, object_bounds, table_plane_unit
 from pipeline.field.extract import extract_mesh, extraction_grid, mesh_stats, occupied_box
 from pipeline.field.train import train_field
 from pipeline.geometry import (
@@ -73,6 +73,28 @@ def test_box_extents_exact_to_a_voxel():
     centre = (mesh.vertices_m.max(0) + mesh.vertices_m.min(0)) / 2
     np.testing.assert_allclose(centre, [0.02, 0.0, -0.04], atol=mesh.voxel_m / 2)
     assert mesh_stats(mesh, self_intersection=True)["watertight"]
+
+
+def test_table_plane_cuts_and_closes_the_mesh():
+    """A sphere standing half below the table: the mesh ends flat at the table, closed."""
+    centre_world = np.array([0.02, -0.01, 0.01])  # 1 cm above the table z = 0
+    radius_m, unit_radius_m = 0.03, 0.05
+    unit_from_world = make_transform(np.eye(3), -centre_world / unit_radius_m, 1 / unit_radius_m)
+    field = SphereField(radius_m / unit_radius_m)
+    plane = table_plane_unit(centre_world, unit_radius_m)
+    mesh = extract_mesh(field, unit_from_world, 96, keep_plane=plane)
+    v = mesh.vertices_m
+    assert abs(v[:, 2].min()) < 1e-6 and abs(v[:, 2].max() - 0.04) < mesh.voxel_m
+    cap = v[:, 2] < 1e-6  # the flat bottom: a disc of the sphere's section at z = 0
+    section_r = np.sqrt(radius_m**2 - 0.01**2)
+    cap_r = np.linalg.norm(v[cap, :2] - centre_world[:2], axis=1).max()
+    assert abs(cap_r - section_r) < mesh.voxel_m
+    assert mesh_stats(mesh, self_intersection=True)["watertight"]
+    # the occupancy cells kept: every cell with a part above the table, none wholly below
+    keep = cells_above(plane, 10)
+    z_lo = centre_world[2] + (-1 + np.arange(10) * 0.2) * unit_radius_m  # cells' bottoms
+    z_hi = z_lo + 0.2 * unit_radius_m
+    np.testing.assert_array_equal(keep[0, 0], z_hi > 0)
 
 
 def test_largest_component_and_occupancy_region():

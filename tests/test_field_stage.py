@@ -69,6 +69,14 @@ def test_bounds_contain_object_and_are_tight(demo, video, board_frame):
     ijk = np.clip(np.floor((unit + 1) * r / 2).astype(int), 0, r - 1)
     assert b.occupancy[ijk[:, 0], ijk[:, 1], ijk[:, 2]].all()
     assert b.occupancy.mean() < 0.3
+    if board_frame:  # the field ends at the table: no cell wholly below z = 0
+        z_top = (b.center[2] + (-1 + (np.arange(r) + 1) * 2 / r) * b.radius)  # cells' tops
+        assert not b.occupancy[:, :, z_top < -1e-9].any()
+        np.testing.assert_allclose(transform_points(np.linalg.inv(b.unit_from_world),
+                                   np.array([[0, 0, -b.keep_plane_unit[3]]]))[0, 2], 0.0,
+                                   atol=1e-12)  # fmt: skip
+    else:
+        assert b.keep_plane_unit is None
 
 
 @pytest.mark.shared_data
@@ -160,6 +168,7 @@ def test_partial_mesh_stage(demo, workspace, trained):
     lo, hi = demo.object_mesh("upright").bounds
     centre = (lo + hi) / 2
     assert np.linalg.norm(verts.mean(0) - centre) < 0.05
+    assert verts[:, 2].min() > -1e-6  # cut at the table
     m = read_json(out["metrics"])
     assert m["vertices"] == len(verts) and m["faces"] == len(faces)
     assert m["closed"] is True and len(m["extents_mm"]) == 3  # marching cubes of a clipped field

@@ -281,3 +281,31 @@ def test_sam2_missing_is_a_clear_error():
         with pytest.raises(InputError, match="sam2_checkpoint is not set"):
             check_available(p)
     assert json.dumps(p.model_dump())  # params stay serialisable for dvc
+
+
+def test_sam2_propagates_a_box_when_installed():
+    """Real SAM2 run: needs the package and NM_SAM2_CHECKPOINT (and NM_SAM2_CONFIG if not the
+    sam2.1 small one): a disc moving over a busy background, boxed in the first frame."""
+    import importlib.util
+    import os
+
+    from pipeline.mask.sam2 import segment_sam2
+
+    if importlib.util.find_spec("sam2") is None:
+        pytest.skip("the optional `sam2` package is not installed")
+    ckpt = os.environ.get("NM_SAM2_CHECKPOINT")
+    if not ckpt:
+        pytest.skip("set NM_SAM2_CHECKPOINT to a SAM2 checkpoint file to run SAM2")
+    p = MaskParams(method="sam2", sam2_checkpoint=ckpt,
+                   sam2_config=os.environ.get("NM_SAM2_CONFIG", MaskParams().sam2_config))
+    rng = np.random.default_rng(4)
+    background = cv2.GaussianBlur(rng.integers(0, 255, (240, 320, 3), dtype=np.uint8), (0, 0), 2)
+    images, truth = [], []
+    for i in range(6):
+        image, m = background.copy(), np.zeros((240, 320), np.uint8)
+        cv2.circle(m, (100 + 15 * i, 120), 45, 1, -1)
+        image[m > 0] = (30, 200, 60)
+        images.append(image)
+        truth.append(m > 0)
+    masks = segment_sam2(images, 0, (55, 75, 145, 165), p)
+    assert min(iou(m, t) for m, t in zip(masks, truth, strict=True)) > 0.8

@@ -8,6 +8,7 @@ graph's content hashing and bad input. The copy trains the fields with the
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -20,7 +21,13 @@ import pytest
 import yaml
 
 from pipeline.cameras import CameraSet
-from pipeline.geometry import camera_centers, pose_errors, similarity_scale
+from pipeline.geometry import (
+    camera_centers,
+    pose_errors,
+    rotation_angle_deg,
+    similarity_scale,
+    transform_points,
+)
 from pipeline.io.atomic import read_json
 from pipeline.io.capture import read_ground_truth
 from pipeline.io.masks import read_masks
@@ -30,7 +37,13 @@ VIDEOS = ("upright", "flipped")
 COPY = ["pyproject.toml", "dvc.yaml", "params.yaml", "pipeline", "stages", "data/capture",
         ".dvc/config", ".dvcignore", ".gitignore"]  # fmt: skip
 FIELD_OVERRIDES = {"preset": "quick"}
+# the joint field at the per-video fields' quick settings (its default preset is ~10 min),
+# a small texture: the test checks the plumbing and the geometry, benchmarks the rest
+FAN_IN_OVERRIDES = {"joint_field": {"preset": "quick", "steps": 1000},
+                    "texture": {"size": 512, "max_views": 12, "eval_views": 4}}  # fmt: skip
 PER_VIDEO = ("frames", "sfm", "marker", "mask", "field", "partial_mesh")
+FAN_IN = ("scale", "register", "joint_field", "mesh", "decimate", "texture", "evaluate",
+          "report")  # fmt: skip
 
 
 def _env() -> dict:
@@ -73,6 +86,8 @@ def project(tmp_path_factory) -> Path:
             shutil.copy2(src, dst)
     params = yaml.safe_load((root / "params.yaml").read_text())
     params["field"].update(FIELD_OVERRIDES)
+    for section, values in FAN_IN_OVERRIDES.items():
+        params[section].update(values)
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     _sh(root, "git", "init", "-q")
     _sh(root, "git", "add", "-A")
@@ -82,12 +97,15 @@ def project(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def repro(project) -> subprocess.CompletedProcess:
-    return _dvc(project, "repro")
+    proc = _dvc(project, "repro")
+    _sh(project, "git", "add", "-A")  # dvc.lock and the .gitignore files DVC wrote
+    _sh(project, "git", "commit", "-qm", "repro")  # what a user commits; experiments need it
+    return proc
 
 
 def test_repro_runs_every_stage(project, repro):
     ran = _ran(repro)
-    assert ran == {f"{s}@{v}" for s in PER_VIDEO for v in VIDEOS}
+    assert ran == {f"{s}@{v}" for s in PER_VIDEO for v in VIDEOS} | set(FAN_IN)
     for v in VIDEOS:
         assert (project / f"data/sfm/{v}/cameras.json").exists()
         assert (project / f"data/sfm/{v}/transforms.json").exists()
@@ -143,6 +161,87 @@ def test_outputs_are_readable_by_nerf_tools(project, repro):
     assert np.asarray(frame["transform_matrix"]).shape == (4, 4)
 
 
+# --- fan-in: registration, joint field, final mesh, exports ------------------------------
+def test_registration_finds_the_flip(project, repro):
+    gt = read_ground_truth(project / "data/capture/ground_truth.json")
+    reg = read_json(project / "data/register/transforms.json")
+    assert reg["reference"] == "upright" and reg["videos"]["flipped"]["method"] == "auto"
+    wfo = {v: gt.videos[v].world_from_object for v in VIDEOS}
+    truth = wfo["upright"] @ np.linalg.inv(wfo["flipped"])  # flipped board -> upright board
+    got = np.asarray(reg["videos"]["flipped"]["ref_from_video"])
+    assert rotation_angle_deg(got[:3, :3] @ truth[:3, :3].T) <= 2.0
+    # the object's points land within 2 mm RMS of their true place (the translation of
+    # the 4x4 itself also carries the rotation error times the board-to-object distance)
+    pts = gt.object_mesh("flipped").vertices
+    err = transform_points(got, pts) - transform_points(truth, pts)
+    assert np.sqrt((err**2).sum(1).mean()) <= 0.002
+
+
+def test_final_mesh_is_complete_metric_and_closed(project, repro):
+    from pipeline.io.field import read_ply
+    from pipeline.render.compare import distances_to_mesh, surface_samples
+
+    gt = read_ground_truth(project / "data/capture/ground_truth.json")
+    truth = gt.object_mesh("upright")
+    verts, faces, colors = read_ply(project / "data/out/mesh.ply")
+    pts, _ = surface_samples(truth.vertices, truth.triangles, 20000)
+    completeness = distances_to_mesh(pts, verts, faces)
+    accuracy = distances_to_mesh(verts, truth.vertices, truth.triangles)
+    # quick fields (the default joint preset is benchmarked): mean 1.5 mm each way
+    assert accuracy.mean() < 0.0015 and completeness.mean() < 0.0015
+    bottom = pts[:, 2] < 1e-4  # the face on the table, seen only by the flipped video
+    assert (completeness[bottom] < 0.003).mean() > 0.8
+    assert read_json(project / "data/metrics/mesh.json")["closed"]
+    dims = read_json(project / "data/out/dimensions.json")["upright"]["extents_mm"]
+    # the demo box, mm; a quick field bulges a few mm at the extremes (benchmarked)
+    np.testing.assert_allclose(dims, [70.0, 50.0, 110.0], atol=6.0)
+
+
+def test_exports_reload_with_texture(project, repro):
+    import trimesh
+
+    out = project / "data/out/textured"
+    for name in ("mesh.obj", "mesh.mtl", "mesh.png", "mesh.glb"):
+        assert (out / name).stat().st_size > 0, name
+    glb = trimesh.load(out / "mesh.glb", force="mesh", process=False)
+    assert glb.visual.kind == "texture" and glb.visual.material.baseColorTexture is not None
+    decimated = read_json(project / "data/metrics/decimate.json")
+    assert len(glb.faces) == decimated["faces_out"] and decimated["closed"]
+    lo, hi = glb.bounds
+    assert 0.09 < np.max(hi - lo) < 0.13  # metres: the 110 mm box
+
+
+def test_evaluation_and_report(project, repro):
+    m = read_json(project / "data/eval/metrics.json")
+    assert m["protocol"]["frames"] == 20
+    # rerendered at the frames, the frame-baked texture beats vertex colours (issue 5)
+    assert m["textured"]["masked"]["psnr"] > m["vertex_colors"]["masked"]["psnr"]
+    assert m["textured"]["mask_iou_mean"] > 0.9
+    rows = (project / "data/eval/frames.csv").read_text().splitlines()
+    assert len(rows) == 21  # header + one row per evaluated frame
+    assert len(list((project / "data/eval/side_by_side").glob("*.jpg"))) == 20
+    html = (project / "data/out/report.html").read_text()
+    assert "<model-viewer" in html and 'id="glb-data"' in html  # viewer and mesh inlined
+
+
+def test_mesh_resolution_experiment_reruns_only_mesh_and_after(project, repro):
+    before = _sh(project, "git", "stash", "list").stdout
+    metrics = project / "data/metrics"
+    saved = Path(shutil.copytree(metrics, project.parent / "metrics-before-exp"))
+    proc = _dvc(project, "exp", "run", "-S", "mesh.resolution=96")
+    ran = _ran(proc)
+    assert ran == {"mesh", "decimate", "texture", "evaluate", "report"}, ran
+    m = read_json(project / "data/metrics/mesh.json")
+    assert m["resolution"] == 96
+    # back to the committed params and outputs for the tests that follow
+    _sh(project, "git", "checkout", "--", "params.yaml", "dvc.lock")
+    _dvc(project, "checkout", "--force")
+    shutil.rmtree(metrics)  # metrics are not cached (cache: false): put them back by hand
+    shutil.move(saved, metrics)
+    assert _sh(project, "git", "stash", "list").stdout == before
+    assert "changed" not in _dvc(project, "status").stdout
+
+
 def test_changing_one_video_reruns_only_its_branch(project, repro):
     assert "changed" not in _dvc(project, "status").stdout
     video = project / "data/capture/upright.mp4"
@@ -184,6 +283,7 @@ def test_params_typo_fails_naming_key(project, repro):
         assert not (project / "data/sfm/flipped").exists()  # no partial output
     finally:
         params.write_text(original)
+        _dvc(project, "checkout", "--force", "sfm@flipped")  # later tests read its outputs
 
 
 # --- masks, fields, partial meshes ---------------------------------------------------------
@@ -220,28 +320,33 @@ def test_partial_mesh_in_board_frame(project, repro, video):
     assert np.all((got.max(0) - got.min(0)) > 0.8 * (hi - lo))
 
 
-def _status(project: Path) -> str:
-    return _dvc(project, "status").stdout
+def _changed_stages(status: str) -> set[str]:
+    return {line.rstrip(":").strip() for line in status.splitlines()
+            if line and not line.startswith("\t") and line.rstrip().endswith(":")}  # fmt: skip
 
 
 def _with_params(project: Path, edit) -> set[str]:
-    """Stages that editing params.yaml with ``edit(raw)`` makes stale (beyond those
-    already stale before: earlier tests change inputs); the file is restored."""
-    before = _changed_stages(_status(project))
+    """Stages whose params change when params.yaml is edited with ``edit(raw)`` (from
+    `dvc status --json`: only params changes count, so stages that earlier tests left
+    stale for other reasons do not blur the answer); the file is restored."""
     params = project / "params.yaml"
     original = params.read_text()
     raw = yaml.safe_load(original)
     edit(raw)
     params.write_text(yaml.safe_dump(raw))
     try:
-        return _changed_stages(_status(project)) - before
+        status = json.loads(_dvc(project, "status", "--json").stdout or "{}")
     finally:
         params.write_text(original)
+    return {stage for stage, changes in status.items() if _params_changed(changes)}
 
 
-def _changed_stages(status: str) -> set[str]:
-    return {line.rstrip(":").strip() for line in status.splitlines()
-            if line and not line.startswith("\t") and line.rstrip().endswith(":")}  # fmt: skip
+def _params_changed(changes: list) -> bool:
+    for change in changes:
+        deps = change.get("changed deps", {}) if isinstance(change, dict) else {}
+        if isinstance(deps.get("params.yaml"), dict):
+            return True
+    return False
 
 
 def test_mask_params_rerun_only_masks_and_after(project, repro):

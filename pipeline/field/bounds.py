@@ -15,6 +15,11 @@
    the unit cube [-1, 1]^3 (cell i spans -1 + [i, i + 1] 2 / R): the cells no mask
    contradicts (seen by any view; not only the frustum intersection, so parts of the
    object that leave the frame stay possible), dilated by one cell.
+4. Board frame (``clip_table``): the object stands on the table, so nothing of it is
+   below z = 0. Seen from above, the masks cannot tell (the space under the object is
+   inside every silhouette), so the occupancy ends at the table and ``keep_plane_unit``
+   tells extraction to close the mesh there (a flat bottom, what the flipped video's
+   field supplies for real in the fan-in).
 """
 
 from __future__ import annotations
@@ -47,6 +52,8 @@ class ObjectBounds:
     search_lo: np.ndarray  # [3] the box that was searched
     search_hi: np.ndarray  # [3]
     n_views: int
+    # [4] (a, b, c, d) in unit coordinates: the object is where a x + b y + c z + d >= 0
+    keep_plane_unit: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -60,6 +67,8 @@ class ObjectBounds:
             "occupancy_resolution": int(self.occupancy.shape[0]),
             "occupancy_fraction": float(self.occupancy.mean()),
             "n_views": self.n_views,
+            "keep_plane_unit": None if self.keep_plane_unit is None
+            else [float(v) for v in self.keep_plane_unit],
         }
 
 
@@ -110,11 +119,13 @@ def object_bounds(
     params: BoundsParams,
     board_frame: bool,
     occupancy_resolution: int = 64,
+    unit_from_world: np.ndarray | None = None,
 ) -> ObjectBounds:
     """Unit sphere and occupancy grid of the object seen in ``masks`` (bool [H, W] each).
 
     ``intrinsics``: one per view or one shared; ``cam_from_world`` [V, 4, 4] in the
-    output world (metres, board frame when ``board_frame``).
+    output world (metres, board frame when ``board_frame``). ``unit_from_world``: use this
+    normalisation (scale + translation) instead of the hull's (a warm start's).
     """
     cfw = np.asarray(cam_from_world, float).reshape(-1, 4, 4)
     if len(masks) < MIN_VIEWS:
@@ -146,15 +157,40 @@ def object_bounds(
         occ_fine, fine = occ, coarse
     h_lo, h_hi = hull_bounds(occ_fine, fine)
 
-    center = (h_lo + h_hi) / 2
-    radius = (1 + params.margin) * float(np.linalg.norm(h_hi - h_lo)) / 2
-    unit_from_world = make_transform(np.eye(3), -center / radius, 1.0 / radius)
+    if unit_from_world is None:
+        center = (h_lo + h_hi) / 2
+        radius = (1 + params.margin) * float(np.linalg.norm(h_hi - h_lo)) / 2
+        unit_from_world = make_transform(np.eye(3), -center / radius, 1.0 / radius)
+    else:  # given (a warm start's normalisation): its sphere, this hull's occupancy
+        unit_from_world = np.asarray(unit_from_world, float)
+        scale = float(np.cbrt(np.linalg.det(unit_from_world[:3, :3])))
+        if not np.allclose(unit_from_world[:3, :3], scale * np.eye(3), atol=1e-9 * scale):
+            raise ValueError("unit_from_world must be a scale and a translation (no rotation)")
+        radius, center = 1.0 / scale, -unit_from_world[:3, 3] / scale
     cells = VoxelGrid.from_bounds(center - radius, center + radius, occupancy_resolution)
     # Occupancy: only what the masks contradict goes; parts of the object that leave the
     # frame in many views (seen by fewer than min_view_fraction) stay possible.
     unit_occ = _hull(cells, masks, intr, cfw, params, frustums=False)
     unit_occ = ndimage.binary_dilation(unit_occ, np.ones((3, 3, 3), bool))
-    return ObjectBounds(unit_from_world, center, radius, h_lo, h_hi, unit_occ, lo, hi, len(masks))
+    plane = None
+    if board_frame and params.clip_table:
+        plane = table_plane_unit(center, radius)
+        unit_occ &= cells_above(plane, occupancy_resolution)
+    return ObjectBounds(unit_from_world, center, radius, h_lo, h_hi, unit_occ, lo, hi, len(masks),
+                        plane)  # fmt: skip
+
+
+def table_plane_unit(center: np.ndarray, radius: float) -> np.ndarray:
+    """The table z_world >= 0 in unit coordinates (unit = (world - center) / radius)."""
+    return np.array([0.0, 0.0, 1.0, float(center[2]) / radius])
+
+
+def cells_above(plane: np.ndarray, resolution: int) -> np.ndarray:
+    """bool [R, R, R]: unit-cube cells with any part on the kept side of ``plane``."""
+    axis = -1 + (np.arange(resolution) + 0.5) * (2.0 / resolution)
+    x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
+    reach = np.abs(plane[:3]).sum() / resolution  # half a cell along the plane's normal
+    return plane[0] * x + plane[1] * y + plane[2] * z + plane[3] >= -reach
 
 
 def _warn_at_border(occ: np.ndarray, board_frame: bool) -> None:

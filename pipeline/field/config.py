@@ -17,9 +17,9 @@ if TYPE_CHECKING:
 @dataclass(frozen=True)
 class FieldConfig:
     # training
-    steps: int = 3000
+    steps: int = 2000
     lr: float = 1e-2
-    lr_warmup_steps: int = 200
+    lr_warmup_steps: int = 100
     lr_min_ratio: float = 0.1  # cosine decay to lr * lr_min_ratio at the last step
     rgb_loss: Literal["l1", "huber"] = "l1"
     huber_delta: float = 0.1
@@ -32,7 +32,7 @@ class FieldConfig:
     base_resolution: int = 16
     max_resolution: int = 1024
     start_levels: int = 4  # progressive levels: active at step 0 ...
-    level_every: int = 200  # ... one more every this many steps (0: all from the start)
+    level_every: int = 150  # ... one more every this many steps (0: all from the start)
     # SDF MLP
     hidden_dim: int = 64
     hidden_layers: int = 1
@@ -43,12 +43,21 @@ class FieldConfig:
     color_hidden_dim: int = 64
     color_hidden_layers: int = 2
     dir_encoding: Literal["sh", "raw"] = "sh"
+    sh_degree: int = 4  # bands of the view direction's SH (4: 16 values, as NeuS2)
     # rendering / sampling
     march_steps: int = 256  # candidate samples across the unit sphere's diameter
     samples_per_step: int = 2**15  # fixed sample bucket per step
     max_rays_per_step: int = 8192
     fg_fraction: float = 0.5  # share of rays drawn from mask pixels (rest: any pixel)
+    # share of the other rays drawn from the background within band_px of the masks (the
+    # silhouette's outside; the rest: anywhere)
+    band_fraction: float = 0.75
+    band_px: int = 16
     init_variance: float = 0.3  # NeuS: inv-sharpness s = exp(10 * variance)
+    # floor under the learned s, log-linear from 1 at step 0 to this at the last step
+    # (0: off). A short CPU run never gets sharp on its own; a sharp density puts the
+    # colour where the mesh will be (the mesh is coloured at its vertices).
+    inv_s_end: float = 1000.0
     cos_anneal_steps: int = 500
     occupancy_resolution: int = 64
     occupancy_update_every: int = 100
@@ -71,6 +80,7 @@ PRESETS: dict[str, FieldConfig] = {
         color_hidden_dim=32, color_hidden_layers=1, march_steps=192, samples_per_step=2**13,
         max_rays_per_step=2048, cos_anneal_steps=100, occupancy_resolution=32,
         occupancy_update_every=50, occupancy_warmup_steps=100, hull_init_steps=60,
+        inv_s_end=500.0,
         log_every=20,
     ),  # fmt: skip
     # CPU: DTU at 800x600 in <= 20 min on 2 cores
@@ -79,7 +89,7 @@ PRESETS: dict[str, FieldConfig] = {
     "gpu": FieldConfig(
         steps=20000, lr_warmup_steps=500, n_levels=16, log2_table_size=19,
         max_resolution=2048, start_levels=8, level_every=500, march_steps=1024,
-        hull_init_steps=500,
+        hull_init_steps=500, inv_s_end=2000.0,
         samples_per_step=2**18, max_rays_per_step=2**16, cos_anneal_steps=2000,
         occupancy_resolution=128, occupancy_update_every=16, occupancy_warmup_steps=500,
         autocast="bf16", log_every=100,

@@ -97,17 +97,26 @@ def model_device(model: torch.nn.Module) -> torch.device:
 
 
 @torch.no_grad()
-def sample_sdf(model: torch.nn.Module, grid: SampleGrid, batch: int = BATCH) -> np.ndarray:
-    """SDF [nx, ny, nz] float32 at the grid points, clipped to the unit sphere."""
+def sample_sdf(
+    model: torch.nn.Module, grid: SampleGrid, batch: int = BATCH,
+    keep_plane: np.ndarray | None = None,
+) -> np.ndarray:
+    """SDF [nx, ny, nz] float32 at the grid points, clipped to the unit sphere and to the
+    half-space ``keep_plane`` [4] (a, b, c, d: kept where a x + b y + c z + d >= 0)."""
     pts = grid.points()
     dev = model_device(model)
     out = np.empty(len(pts), np.float32)
     raw_lo, raw_hi = np.inf, -np.inf
+    plane = None if keep_plane is None else torch.as_tensor(keep_plane, dtype=torch.float32)
+    if plane is not None:
+        plane = (plane / plane[:3].norm()).to(dev)  # a true distance to the plane
     for s in range(0, len(pts), batch):
         x = torch.from_numpy(pts[s : s + batch]).to(dev)
         d = model.sdf(x).float()  # [B]
         raw_lo, raw_hi = min(raw_lo, float(d.min())), max(raw_hi, float(d.max()))
         d = torch.maximum(d, torch.linalg.norm(x, dim=-1) - 1.0)
+        if plane is not None:
+            d = torch.maximum(d, -(x @ plane[:3] + plane[3]))
         out[s : s + batch] = d.cpu().numpy()
     if not np.all(np.isfinite(out)):
         raise ReconstructionError("the field's SDF is not finite on the extraction grid: "
@@ -192,15 +201,17 @@ def extract_mesh(
     color: ColorMethod = "opposite_normal",
     fixed_dir: np.ndarray | None = None,
     keep_largest: bool = True,
+    keep_plane: np.ndarray | None = None,
 ) -> MeshResult:
     """The field's surface in world coordinates with vertex colours (see module doc).
 
     ``occupancy``: bool [R, R, R] over the unit cube [-1, 1]^3 bounding the region to
     mesh; ``fixed_dir``: world view direction for ``color="fixed_dir"`` (default
-    straight down).
+    straight down); ``keep_plane``: unit-coordinate half-space [4] the mesh is cut to
+    and closed at (ObjectBounds.keep_plane_unit: the table).
     """
     grid = extraction_grid(resolution, occupancy)
-    verts, faces = surface(sample_sdf(model, grid), grid)
+    verts, faces = surface(sample_sdf(model, grid, keep_plane=keep_plane), grid)
     n_comp = 1
     if keep_largest:
         verts, faces, n_comp = largest_component(verts, faces)

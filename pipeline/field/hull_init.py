@@ -53,13 +53,18 @@ def strict_hull(occ: np.ndarray, views, unit_from_world: np.ndarray) -> np.ndarr
     return out.reshape(occ.shape)
 
 
-def _sample_points(occ: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
+def _boundary_cells(occ: torch.Tensor) -> torch.Tensor:
+    """Flat indices of the cells on either side of the hull's surface."""
+    x = occ[None, None].float()
+    grown = F.max_pool3d(x, 3, 1, 1)[0, 0] > 0
+    shrunk = -F.max_pool3d(-x, 3, 1, 1)[0, 0] > 0
+    return torch.nonzero((grown & ~shrunk).view(-1)).squeeze(1)
+
+
+def _sample_points(boundary: torch.Tensor, r: int, n: int, gen: torch.Generator) -> torch.Tensor:
     """n points [n, 3]: half uniform in the cube, half in the hull's boundary cells."""
-    dev, r = occ.device, occ.shape[0]
+    dev = boundary.device
     x = torch.rand(n // 2, 3, generator=gen, device=dev) * 2 - 1
-    grow = F.max_pool3d(occ[None, None].float(), 3, 1, 1)[0, 0] > 0
-    boundary = torch.nonzero((grow & ~occ).view(-1) | (occ & ~(-F.max_pool3d(
-        -occ[None, None].float(), 3, 1, 1)[0, 0] > 0)).view(-1)).squeeze(1)  # fmt: skip
     pick = boundary[torch.randint(0, boundary.numel(), (n - n // 2,), generator=gen, device=dev)]
     ijk = torch.stack([pick // (r * r), (pick // r) % r, pick % r], -1).float()
     y = (ijk + torch.rand(len(pick), 3, generator=gen, device=dev)) * (2.0 / r) - 1.0
@@ -81,10 +86,11 @@ def fit_to_hull(
     if steps <= 0 or not bool(occ.any()):
         return float("nan")
     target = torch.from_numpy(hull_sdf(occ.cpu().numpy())).to(occ.device)[None, None]
+    boundary = _boundary_cells(occ)
     opt = torch.optim.Adam(model.parameters(), lr=lr, betas=(0.9, 0.99), eps=1e-15)
     err = torch.tensor(float("nan"))
     for _ in range(steps):
-        x = _sample_points(occ, n_points, gen)  # [n, 3]
+        x = _sample_points(boundary, occ.shape[0], n_points, gen)  # [n, 3]
         # grid_sample's (x, y, z) index (W, H, D): our [ix, iy, iz] grid is D=ix, W=iz
         g = x[:, [2, 1, 0]].view(1, -1, 1, 1, 3)
         want = F.grid_sample(target, g, align_corners=False, padding_mode="border").view(-1)

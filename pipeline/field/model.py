@@ -21,8 +21,9 @@ from pipeline.field.encoding import HashGrid
 SOFTPLUS_BETA = 100.0  # NeuS / IDR: a smooth ReLU, smooth SDF normals
 
 
-def sh_encode(d: torch.Tensor) -> torch.Tensor:
-    """Real spherical harmonics up to degree 3 (16 values) of unit vectors d [N, 3]."""
+def sh_encode(d: torch.Tensor, degree: int = 4) -> torch.Tensor:
+    """Real spherical harmonics of unit vectors d [N, 3]: the first ``degree`` bands
+    (tcnn's convention: degree 4 = bands 0..3 = 16 values) -> [N, degree^2]."""
     x, y, z = d.unbind(-1)
     xx, yy, zz = x * x, y * y, z * z
     return torch.stack([
@@ -35,7 +36,7 @@ def sh_encode(d: torch.Tensor) -> torch.Tensor:
         0.45704579946446572 * y * (1.0 - 5.0 * zz), 0.3731763325901154 * z * (5.0 * zz - 3.0),
         0.45704579946446572 * x * (1.0 - 5.0 * zz), 1.4453057213202769 * z * (xx - yy),
         0.59004358992664352 * x * (-xx + 3.0 * yy),
-    ], -1)  # fmt: skip
+    ][: degree * degree], -1)  # fmt: skip
 
 
 class NeuSField(torch.nn.Module):
@@ -52,7 +53,7 @@ class NeuSField(torch.nn.Module):
             torch.nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:], strict=True)
         )
         self.sdf_out = torch.nn.Linear(h, 1 + g)
-        dir_dim = 16 if cfg.dir_encoding == "sh" else 3
+        dir_dim = cfg.sh_degree**2 if cfg.dir_encoding == "sh" else 3
         cdims = [g + 3 + dir_dim] + [cfg.color_hidden_dim] * cfg.color_hidden_layers
         self.color_layers = torch.nn.ModuleList(
             torch.nn.Linear(a, b) for a, b in zip(cdims[:-1], cdims[1:], strict=True)
@@ -60,6 +61,7 @@ class NeuSField(torch.nn.Module):
         self.color_out = torch.nn.Linear(cdims[-1], 3)
         # NeuS: inv-sharpness s = exp(10 * variance), learned
         self.variance = torch.nn.Parameter(torch.tensor(float(cfg.init_variance)))
+        self.register_buffer("s_floor", torch.tensor(0.0))  # set by the trainer's schedule
         # Progressive levels normally skip the inactive levels' compute; under
         # torch.compile (fixed shapes) they are computed and masked instead.
         self.masked_levels = False
@@ -93,7 +95,8 @@ class NeuSField(torch.nn.Module):
 
     # ---------------------------------------------------------------- helpers
     def inv_s(self) -> torch.Tensor:
-        return torch.exp(self.variance * 10.0).clamp(1e-6, 1e6)
+        """NeuS inv-sharpness: learned, never below the schedule's floor ``s_floor``."""
+        return torch.maximum(torch.exp(self.variance * 10.0), self.s_floor).clamp(1e-6, 1e6)
 
     def set_active_levels(self, n: int) -> None:
         if not self.masked_levels:
@@ -159,7 +162,7 @@ class NeuSField(torch.nn.Module):
     def _color_t(self, geo: torch.Tensor, grad: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
         """rgb [3, N] from geo features [G, N], SDF gradients [3, N], view dirs [3, N]."""
         n = grad / (grad.norm(dim=0, keepdim=True) + 1e-6)
-        d = sh_encode(dt.t()).t() if self.cfg.dir_encoding == "sh" else dt
+        d = sh_encode(dt.t(), self.cfg.sh_degree).t() if self.cfg.dir_encoding == "sh" else dt
         h = torch.cat([geo.to(n.dtype), n, d.to(n.dtype)], 0)  # [G + 3 + D, N]
         for lin in self.color_layers:
             h = F.relu(torch.addmm(lin.bias[:, None], lin.weight, h))

@@ -86,7 +86,7 @@ def active_levels(step: int, cfg: FieldConfig) -> int:
 class _Trainer:
     def __init__(self, views, unit_from_world, fc: FieldConfig, seed: int, dev, occ_init):
         self.cfg, self.dev = fc, dev
-        self.views = ViewSet(views, unit_from_world, dev)
+        self.views = ViewSet(views, unit_from_world, dev, fc.band_px)
         with torch.random.fork_rng(devices=[]):  # model init from the seed, caller's RNG intact
             torch.manual_seed(seed)
             self.model = NeuSField(fc).to(dev)
@@ -122,6 +122,12 @@ class _Trainer:
         err = fit_to_hull(self.model, self.hull, cfg.hull_init_steps,
                           max(cfg.samples_per_step // 2, 1024), cfg.lr, self.gen)  # fmt: skip
         self.hull_fit_err = err
+        # The shape is now known to about a hull cell: start the NeuS density that sharp
+        # rather than at init_variance's blur (which would make background rays near the
+        # object opaque and have the mask loss undo the warm start).
+        s = max(float(self.model.inv_s().detach()), self.hull.shape[0] / 2.0)
+        with torch.no_grad():
+            self.model.variance.fill_(math.log(s) / 10.0)
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict:
@@ -157,6 +163,8 @@ class _Trainer:
     def _schedule(self) -> None:
         cfg, step = self.cfg, self.step
         self.model.set_active_levels(active_levels(step, cfg))
+        if cfg.inv_s_end > 0:
+            self.model.s_floor.fill_(cfg.inv_s_end ** min(step / max(cfg.steps - 1, 1), 1.0))
         f = lr_factor(step, cfg)
         for g in self.opt.param_groups:
             g["lr"] = cfg.lr * f
@@ -170,7 +178,8 @@ class _Trainer:
         n = int(cfg.samples_per_step / max(self.samples_per_ray, 1.0))
         n = max(64, min(cfg.max_rays_per_step, n))
         n_fg = int(round(n * cfg.fg_fraction))
-        pix = self.views.sample(n_fg, n - n_fg, self.gen)
+        n_band = int(round((n - n_fg) * cfg.band_fraction))
+        pix = self.views.sample(n_fg, n - n_fg - n_band, self.gen, n_band)
         return self.views.rays(pix)
 
     def _evaluate(self, x: torch.Tensor, dirs: torch.Tensor):
@@ -210,8 +219,8 @@ class _Trainer:
         loss = terms["loss"]
         if not torch.isfinite(loss):
             raise ReconstructionError(
-                f"field: the loss became {float(loss)} at step {self.step}; training stopped "
-                "(the last checkpoint is kept). Check the cameras/masks, or lower field.lr"
+                f"field: the loss became {float(loss.detach())} at step {self.step}; training "
+                "stopped (the last checkpoint is kept). Check the cameras/masks, or lower field.lr"
             )
         self.opt.zero_grad(set_to_none=True)
         if loss.requires_grad:
@@ -257,7 +266,7 @@ def losses(cfg: FieldConfig, rays: dict, ray_ok: torch.Tensor, acc: torch.Tensor
 def train_field(
     views: list[TrainView],
     unit_from_world: np.ndarray,
-    cfg: FieldParams,
+    cfg: FieldParams | FieldConfig,
     *,
     occupancy_init: np.ndarray | None = None,
     device: str = "auto",
@@ -270,7 +279,12 @@ def train_field(
     """Train a NeuSField on ``views`` (world = metres) normalised by ``unit_from_world``.
 
     occupancy_init: bool [R, R, R] over the unit cube [-1, 1]^3, indexed [ix, iy, iz]
-    (e.g. the visual hull); None = everywhere. ``device="auto"`` defers to cfg.device.
+    (cell i spans -1 + [i, i + 1] 2 / R; e.g. the visual hull); None = everywhere. It
+    bounds where samples are taken and, carved strictly with the views' masks, is the
+    shape the SDF is fitted to before rendering starts (``hull_init_steps``; not when
+    resuming or warm-starting from ``init_model_state``). ``device="auto"`` defers to
+    cfg.device. ``on_checkpoint`` gets the full state every ``checkpoint_every`` steps;
+    pass one back as ``resume`` to continue (same views and settings).
     """
     # Denormal floats (the tiny initial hash-table values, their gradients and Adam
     # moments) slow CPU arithmetic several-fold; flushing them changes nothing useful.

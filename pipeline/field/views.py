@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 
@@ -60,10 +61,22 @@ def camera_rays(
     return np.broadcast_to(unit_from_cam[:3, 3], d.shape).copy(), d
 
 
-class ViewSet:
-    """Pixels, masks and cameras of all views, flat, on ``device``."""
+def silhouette_band(mask: np.ndarray, band_px: int) -> np.ndarray:
+    """Flat ids of the pixels [n] outside ``mask`` (bool [H, W]) within ``band_px`` of it."""
+    k = 2 * band_px + 1
+    grown = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    return np.flatnonzero((grown > 0) & ~mask)
 
-    def __init__(self, views: list[TrainView], unit_from_world: np.ndarray, device: torch.device):
+
+class ViewSet:
+    """Pixels, masks and cameras of all views, flat, on ``device``.
+
+    Background pixels within ``band_px`` of a mask are indexed apart (``band``): rays
+    far from the object miss its region and teach nothing, rays just outside its
+    silhouette are the ones that keep the surface from bloating."""
+
+    def __init__(self, views: list[TrainView], unit_from_world: np.ndarray, device: torch.device,
+                 band_px: int = 0):  # fmt: skip
         check_views(views)
         self.device = device
         sizes = [v.intrinsics.width * v.intrinsics.height for v in views]
@@ -80,6 +93,11 @@ class ViewSet:
         if fg.size == 0:
             raise InputError("neural field: every mask is empty; nothing to reconstruct")
         self.fg = torch.from_numpy(fg.astype(np.int64)).to(device)  # [P_fg] global pixel ids
+        band = [silhouette_band(v.mask, band_px) + o for v, o in
+                zip(views, np.cumsum([0, *sizes[:-1]]), strict=True)
+                if v.mask is not None and band_px > 0]  # fmt: skip
+        band = np.concatenate(band) if band else np.zeros(0, np.int64)
+        self.band = torch.from_numpy(band.astype(np.int64)).to(device)  # [P_band] global ids
         self.has_mask = torch.tensor([v.mask is not None for v in views], device=device)  # [V]
         self.width = torch.tensor([v.intrinsics.width for v in views], device=device)  # [V]
         k = np.array([[v.intrinsics.fx, v.intrinsics.fy, v.intrinsics.cx, v.intrinsics.cy]
@@ -114,12 +132,17 @@ class ViewSet:
     def __len__(self) -> int:
         return len(self.width)
 
-    def sample(self, n_fg: int, n_any: int, gen: torch.Generator) -> torch.Tensor:
-        """Global pixel ids [n_fg + n_any]: from mask pixels, then from anywhere."""
+    def sample(self, n_fg: int, n_any: int, gen: torch.Generator, n_band: int = 0) -> torch.Tensor:
+        """Global pixel ids [n_fg + n_band + n_any]: from mask pixels, from the background
+        band around the masks (none indexed: from anywhere), then from anywhere."""
         dev = self.device
         a = self.fg[torch.randint(0, self.fg.numel(), (n_fg,), generator=gen, device=dev)]
+        if self.band.numel() == 0:
+            n_any, n_band = n_any + n_band, 0
+        c = self.band[torch.randint(0, max(self.band.numel(), 1), (n_band,), generator=gen,
+                                    device=dev)]  # fmt: skip
         b = torch.randint(0, self.n_pixels, (n_any,), generator=gen, device=dev)
-        return torch.cat([a, b])
+        return torch.cat([a, c, b])
 
     def rays(self, pix: torch.Tensor) -> dict[str, torch.Tensor]:
         """Rays and targets of global pixel ids pix [R]."""

@@ -63,7 +63,7 @@ def write_obj(mesh: TexturedMesh, path: str | Path) -> Path:
     faces = np.arange(1, 3 * n + 1).reshape(n, 3)  # one vt per triangle corner
     f = np.stack([mesh.triangles + 1, faces], -1).reshape(n, 6)
     with open(path, "w") as out:
-        out.write(f"# NeuralMeshing ground-truth mesh, metres\nmtllib {stem}.mtl\n")
+        out.write(f"# NeuralMeshing mesh, metres\nmtllib {stem}.mtl\n")
         np.savetxt(out, mesh.vertices, fmt="v %.9g %.9g %.9g")
         np.savetxt(out, mesh.triangle_uvs.reshape(-1, 2), fmt="vt %.9g %.9g")
         out.write(f"usemtl {stem}\n")

@@ -1,11 +1,19 @@
 """Seeds from a 3D region -> GrabCut in every frame -> visual hull of the masks -> new seeds.
 
-Each round projects the current region into every frame, segments every frame from
-those seeds (threads: OpenCV releases the GIL) and carves the region with the new
-masks (pipeline.hull.carve, a few views may disagree). The hull is the consistency
-check across the video: a leak or a miss in one frame does not survive the others.
-The last hull scores every mask (IoU with the hull's silhouette); frames that
-disagree are segmented again from tighter seeds, and flagged if they still disagree.
+Round 0 projects the first region (geometric.py, box.py) into every frame: GrabCut
+decides within a band around its silhouette. Each later round carves the region's grid
+(refitted, finer) with the last masks twice: a *loose* hull (a few views may disagree,
+pipeline.hull.carve's rule, coarse-to-fine in carve.py) bounds where the object may be,
+a *strict* one (inside every mask) eroded is surely object. With the board, the table
+cue (plane.py) adds sure table pixels and, near the strict hull, sure off-table ones,
+and the hull is carved with the masks plus the clear off-table pixels (GrabCut may drop
+object parts coloured like the table; the hull keeps them when all views agree).
+Frames are segmented in threads (OpenCV releases the GIL).
+
+The hull is the consistency check along the video: a leak or a miss in one frame does
+not survive the others. A last hull of the final masks cuts each mask to what the views
+agree on and scores it (``agreement``); frames below ``consistency_min`` are segmented
+again from tight seeds, and flagged later if they still disagree.
 """
 
 from __future__ import annotations
@@ -33,9 +41,9 @@ from pipeline.params import MaskParams
 # from the nearest neighbours.
 BASE_M = 0.015
 
-OFF_TABLE_REACH_PX = 3
-MIN_VIEW_FRAC = 0.5
-OUTLIER_AREA = 0.3
+OFF_TABLE_REACH_PX = 3  # sure off-table pixels: at most this far outside the strict hull
+MIN_VIEW_FRAC = 0.5  # a hull voxel must be in view of half the frames (see hull_of)
+OUTLIER_AREA = 0.3  # masks smaller than this x the median do not carve (carving_views)
 
 SeedFn = Callable[[int, np.ndarray], Seeds]  # (view index, region silhouette) -> seeds
 

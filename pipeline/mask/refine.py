@@ -122,10 +122,25 @@ def grabcut(
     result = (work == FGD) | (work == PR_FGD)
     if scale < 1.0:
         up = cv2.resize(result.astype(np.float32), (sub.shape[1], sub.shape[0]),
-                        interpolation=cv2.INTER_LINEAR)  # fmt: skip
-        result = ((up > 0.5) | (sub == FGD)) & (sub != BGD)
+                        interpolation=cv2.INTER_LINEAR) > 0.5  # fmt: skip
+        result = snap_to_edges(crop, up, int(np.ceil(1.0 / scale)) + 1)
+        result = (result | (sub == FGD)) & (sub != BGD)
     out[box] = result
     return out
+
+
+def snap_to_edges(image: np.ndarray, mask: np.ndarray, band_px: int) -> np.ndarray:
+    """A coarse mask's boundary moved to the image's edges within ``band_px`` of it, at full
+    resolution (OpenCV's marker watershed, seeded inside and outside the band)."""
+    if not mask.any() or mask.all():
+        return mask
+    markers = np.zeros(mask.shape, np.int32)
+    markers[~dilate(mask, band_px)] = 1
+    markers[erode(mask, band_px)] = 2
+    if not (markers == 2).any():
+        return mask
+    cv2.watershed(np.ascontiguousarray(image), markers)
+    return (markers == 2) | ((markers == -1) & mask)  # watershed lines: keep the coarse side
 
 
 def largest_component(mask: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:

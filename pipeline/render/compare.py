@@ -70,9 +70,25 @@ def visible_from_cameras(
     offset: float = 1e-4,
 ) -> np.ndarray:
     """bool [N]: seen (unoccluded, inside the image) from at least one camera."""
+    return view_counts(points, normals, vertices, faces, intrinsics, cam_from_world, offset,
+                       cap=1) > 0  # fmt: skip
+
+
+def view_counts(
+    points: np.ndarray,  # [N, 3]
+    normals: np.ndarray,  # [N, 3] outward
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    intrinsics: Sequence[Intrinsics],
+    cam_from_world: np.ndarray,  # [C, 4, 4]
+    offset: float = 1e-4,
+    cap: int | None = None,
+) -> np.ndarray:
+    """int [N]: how many cameras see each point (unoccluded by the mesh, in the image,
+    facing it); counting stops at ``cap`` per point (cheaper when only "seen?" matters)."""
     scene = _scene(vertices, faces)
     p = np.asarray(points, float) + offset * np.asarray(normals, float)  # off the surface
-    seen = np.zeros(len(p), bool)
+    count = np.zeros(len(p), np.int32)
     for c, cfw in enumerate(np.asarray(cam_from_world, float).reshape(-1, 4, 4)):
         intr = intrinsics[0 if len(intrinsics) == 1 else c]
         uv, depth = project(p, intr, cfw)
@@ -82,14 +98,17 @@ def visible_from_cameras(
         # facing the camera (closed surfaces are never seen from behind; this also
         # covers rays that slip through an edge of the ray caster's mesh)
         facing = np.einsum("ij,ij->i", eye - p, normals) > 0
-        idx = np.flatnonzero(inside & facing & ~seen)
+        todo = inside & facing
+        if cap is not None:
+            todo &= count < cap
+        idx = np.flatnonzero(todo)
         if len(idx) == 0:
             continue
         d = p[idx] - eye  # [M, 3]: t = 1 at the point
         rays = np.concatenate([np.broadcast_to(eye, d.shape), d], 1).astype(np.float32)
         t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        seen[idx[t >= 1.0 - 1e-4]] = True  # nothing in between (inf: no hit at all)
-    return seen
+        count[idx[t >= 1.0 - 1e-4]] += 1  # nothing in between (inf: no hit at all)
+    return count
 
 
 def distances_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

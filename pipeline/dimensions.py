@@ -1,0 +1,76 @@
+"""What a user reads off a metric mesh: its size in mm with the scale's uncertainty, and
+which parts of the surface no frame saw (where to film again)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+DIRECTIONS = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0),
+              "top (+z)": (0, 0, 1), "bottom (-z)": (0, 0, -1)}  # fmt: skip
+
+
+def object_dimensions(vertices_m: np.ndarray, rel_sigma: float, voxel_m: float = 0.0) -> dict:
+    """Extents in mm of vertices [V, 3] (reference board frame, z up), two boxes:
+    ``upright``: z from the table up, x/y the smallest rectangle around the footprint
+    (cv2.minAreaRect; length >= width); ``oriented``: open3d's minimal oriented box.
+    sigma_mm: the scale's relative sigma times the extent, with half a marching-cubes
+    voxel (the surface's quantisation) in quadrature."""
+    v = np.asarray(vertices_m, float)
+    # in mm: OpenCV's rectangle fit rounds tiny coordinates
+    (cx, cy), (a, b), yaw = cv2.minAreaRect((v[:, :2] * 1e3).astype(np.float32))
+    (cx, cy), a, b = (cx / 1e3, cy / 1e3), a / 1e3, b / 1e3
+    length, width = max(a, b), min(a, b)
+    height = float(v[:, 2].max() - v[:, 2].min())
+    obb = o3d.geometry.OrientedBoundingBox.create_from_points_minimal(
+        o3d.utility.Vector3dVector(v)
+    )
+    oriented = np.sort(np.asarray(obb.extent))[::-1]
+
+    def mm(extents) -> dict:
+        e = np.asarray(extents, float)
+        sigma = np.sqrt((e * rel_sigma) ** 2 + (voxel_m / 2) ** 2)
+        return {"extents_mm": [round(float(x) * 1e3, 3) for x in e],
+                "sigma_mm": [round(float(s) * 1e3, 3) for s in sigma]}  # fmt: skip
+
+    return {
+        "units": "mm",
+        "upright": {**mm([length, width, height]), "axes": ["length", "width", "height"],
+                    "yaw_deg": round(float(yaw if a >= b else yaw + 90.0), 3),
+                    "footprint_center_mm": [round(cx * 1e3, 3), round(cy * 1e3, 3)]},  # fmt: skip
+        "oriented": {**mm(oriented), "center_mm": [round(float(c) * 1e3, 3) for c in obb.center],
+                     "rotation": np.asarray(obb.R).tolist()},  # fmt: skip
+        "scale_rel_sigma": float(rel_sigma),
+    }
+
+
+def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    v = np.asarray(vertices, float)
+    return 0.5 * np.linalg.norm(np.cross(v[faces[:, 1]] - v[faces[:, 0]],
+                                         v[faces[:, 2]] - v[faces[:, 0]]), axis=1)  # fmt: skip
+
+
+def coverage_report(
+    vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, counts: np.ndarray,
+    min_views: int,
+) -> dict:
+    """Share of the surface area seen by fewer than ``min_views`` frames, and where it
+    faces (area by the nearest of six axis directions): a recapture hint."""
+    area = triangle_areas(vertices, faces)  # [F]
+    face_counts = np.asarray(counts)[faces].min(1)  # a face is seen as well as its worst corner
+    unseen = face_counts < min_views
+    total = float(area.sum())
+    n = np.asarray(normals, float)[faces].mean(1)  # [F, 3]
+    dirs = np.array(list(DIRECTIONS.values()), float)
+    nearest = np.argmax(n @ dirs.T, axis=1)
+    by_dir = {name: round(float(area[unseen & (nearest == i)].sum() / max(total, 1e-12)), 5)
+              for i, name in enumerate(DIRECTIONS)}  # fmt: skip
+    return {
+        "min_views": int(min_views),
+        "unobserved_area_frac": round(float(area[unseen].sum() / max(total, 1e-12)), 5),
+        "unobserved_by_direction": by_dir,
+        "views_per_vertex": {"median": float(np.median(counts)), "min": int(np.min(counts)),
+                             "max": int(np.max(counts))},  # fmt: skip
+        "area_m2": total,
+    }

@@ -1,0 +1,1 @@
+"""Operations on the final triangle mesh (decimation)."""

@@ -1,0 +1,176 @@
+"""Register one video's partial mesh onto the reference video's: hypotheses, ICP, validation.
+
+    hypotheses (RANSAC on FPFH features at several voxel sizes and seeds, or the user's point
+    pairs) -> point-to-plane ICP -> + the 180 deg turns about the principal axes (auto) -> ICP
+    -> the translation refined on the silhouettes (``silhouette_refine``)
+    -> every one scored by silhouette IoU in both videos' frames -> the best mean IoU (ties
+    within ``iou_tie``: the best colour agreement, then ICP fitness) -> below ``min_iou`` an
+    error naming the video -> relative scale by scale-free ICP.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from pipeline.errors import ReconstructionError
+from pipeline.register.align import (
+    dedupe,
+    from_point_pairs,
+    icp,
+    ransac_hypotheses,
+    scale_icp,
+    symmetry_variants,
+    table_contact,
+)
+from pipeline.register.cloud import PartialMesh, preprocess, sample_surface
+from pipeline.register.validate import (
+    Silhouettes,
+    ViewSet,
+    color_agreement,
+    photo_consistency,
+    refine_translation,
+    silhouette_ious,
+)
+
+
+@dataclass
+class VideoSide:
+    name: str
+    mesh: PartialMesh  # its board frame, metres
+    views: ViewSet  # a few of its frames (cameras in its board frame) with masks
+    photo_views: ViewSet | None = None  # a few frames with images, for photo_consistency
+
+
+@dataclass
+class Hypothesis:
+    label: str
+    ref_from_video: np.ndarray  # [4, 4] rigid
+    fitness: float
+    inlier_rmse_m: float
+    iou_ref_in_video: float  # reference mesh in the video's frames, mean over frames
+    iou_video_in_ref: float
+    iou_mean: float  # over all frames of both videos
+    iou_min: float
+    color_corr: float | None
+    photo_corr: float | None = None  # the frames' luminance at common points (validate.py)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["ref_from_video"] = np.asarray(self.ref_from_video).tolist()
+        return d
+
+
+@dataclass
+class PairResult:
+    video: str
+    method: str  # auto | manual
+    best: Hypothesis
+    hypotheses: list[Hypothesis]  # every validated one, best first
+    scale_ratio: float
+    points_rms_m: float | None = None  # manual: residual of the picked pairs
+    wall_s: float = 0.0
+
+
+def _clouds(side: VideoSide, p, voxel_m: float):
+    raw = sample_surface(side.mesh, p.n_points, p.table_cut_m, seed=p.seed)
+    fine, _ = preprocess(raw, voxel_m)
+    return raw, fine
+
+
+def choose(hyps: list[Hypothesis], iou_tie: float) -> list[Hypothesis]:
+    """Best first: mean IoU; within ``iou_tie`` of the best, the frames' photo-consistency
+    (else the partial meshes' colour agreement), then fitness (silhouettes cannot tell a box
+    from itself turned about an axis; its print can)."""
+    top = max(h.iou_mean for h in hyps)
+
+    def key(h: Hypothesis):
+        photo = -2.0 if h.photo_corr is None else h.photo_corr
+        color = -2.0 if h.color_corr is None else h.color_corr
+        return (h.iou_mean >= top - iou_tie, photo, color, h.fitness, h.iou_mean)
+
+    return sorted(hyps, key=key, reverse=True)
+
+
+def register_pair(
+    ref: VideoSide, video: VideoSide, p, points: list[tuple[np.ndarray, np.ndarray]] | None = None
+) -> PairResult:
+    """``p``: RegisterParams. ``points``: [(ref_xyz, video_xyz), ...] for the manual path."""
+    t0 = time.perf_counter()
+    diag = ref.mesh.diagonal_m()
+    fine_voxel = p.icp_voxel_fraction * diag
+    dists = [f * diag for f in p.icp_distance_fractions]
+    ref_raw, ref_fine = _clouds(ref, p, fine_voxel)
+    vid_raw, vid_fine = _clouds(video, p, fine_voxel)
+    # the wide first ICP passes on a cloud 3x coarser: they only need to get close
+    ref_mid, _ = preprocess(ref_raw, 3 * fine_voxel)
+    vid_mid, _ = preprocess(vid_raw, 3 * fine_voxel)
+
+    points_rms = None
+    if points:
+        init, points_rms = from_point_pairs(np.array([a for a, _ in points]),
+                                            np.array([b for _, b in points]))  # fmt: skip
+        coarse = [("manual points", init)]
+    else:
+        coarse = ransac_hypotheses(vid_raw, ref_raw, [f * diag for f in p.voxel_fractions],
+                                   list(p.seeds), p.ransac_iterations)  # fmt: skip
+
+    vid_low, ref_low = np.asarray(vid_raw.points), np.asarray(ref_raw.points)
+
+    def refine(cands):
+        out = []
+        for label, t in cands:
+            t, *_ = icp(vid_mid, ref_mid, t, dists[:-1], p.icp_max_iterations)
+            t, fitness, rmse = icp(vid_fine, ref_fine, t, dists[-1:], p.icp_max_iterations)
+            if p.table_contact:
+                t = table_contact(t, vid_low, ref_low)
+            out.append((label, t, fitness, rmse))
+        return dedupe(out, key=lambda r: r[1])
+
+    # distinct results, best fitness first: a wrong object gives a new one every run
+    coarse = dedupe(coarse, key=lambda c: c[1], deg=10.0, metres=0.01)
+    refined = sorted(refine(coarse), key=lambda r: -r[2])[: p.max_hypotheses]
+    if not points and p.symmetry_variants:
+        vp, rp = np.asarray(vid_fine.points), np.asarray(ref_fine.points)
+        turned = [v for _, t, *_ in refined for v in symmetry_variants(t, vp, rp)]
+        refined = dedupe(refined + refine(turned), key=lambda r: r[1])
+
+    sil_ref, sil_vid = Silhouettes(ref.mesh), Silhouettes(video.mesh)
+    vid_pts, ref_pts = np.asarray(vid_fine.points), np.asarray(ref_fine.points)
+    vid_rgb = np.asarray(vid_fine.colors) if vid_fine.has_colors() else None
+    ref_rgb = np.asarray(ref_fine.colors) if ref_fine.has_colors() else None
+    ref_n = np.asarray(ref_fine.normals) if ref_fine.has_normals() else None
+    if ref_n is not None:  # outward: the sampled triangle normals point out (cloud.py)
+        ref_n = ref_n / np.maximum(np.linalg.norm(ref_n, axis=1, keepdims=True), 1e-12)
+    hyps = []
+    for label, t, fitness, rmse in refined:
+        if p.silhouette_refine:
+            t, _ = refine_translation(sil_ref, sil_vid, ref.views, video.views, t)
+        a = silhouette_ious(sil_ref, video.views, np.linalg.inv(t))  # [Nv]
+        b = silhouette_ious(sil_vid, ref.views, t)  # [Nr]
+        both = np.concatenate([a, b])
+        moved = vid_pts @ t[:3, :3].T + t[:3, 3]
+        corr = color_agreement(moved, vid_rgb, ref_pts, ref_rgb, dists[-1])
+        photo = None
+        if ref.photo_views is not None and video.photo_views is not None and ref_n is not None:
+            photo = photo_consistency(sil_ref, ref_pts, ref_n, ref.photo_views,
+                                      video.photo_views, t, 0.5 * fine_voxel)  # fmt: skip
+        hyps.append(Hypothesis(label, t, fitness, rmse, float(a.mean()), float(b.mean()),
+                               float(both.mean()), float(both.min()), corr, photo))  # fmt: skip
+    hyps = choose(hyps, p.iou_tie)
+    best = hyps[0]
+    if best.iou_mean < p.min_iou:
+        how = "the picked points" if points else f"{len(hyps)} hypotheses"
+        raise ReconstructionError(
+            f"registration of video {video.name!r} onto {ref.name!r} failed: the best of "
+            f"{how} ({best.label}) reaches silhouette IoU {best.iou_mean:.3f} < "
+            f"register.min_iou {p.min_iou}: the captures do not overlap enough, show different "
+            "objects, or a mask/partial mesh is bad. Check the contact sheets and partial "
+            "meshes, or give point pairs in register.points (neuralmeshing pick-points)",
+            video=video.name,
+        )
+    scale = scale_icp(vid_fine, ref_fine, best.ref_from_video, dists[-1], p.icp_max_iterations)
+    return PairResult(video.name, "manual" if points else "auto", best, hyps, scale, points_rms,
+                      time.perf_counter() - t0)  # fmt: skip

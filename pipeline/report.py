@@ -1,0 +1,192 @@
+"""The user's report: one self-contained HTML page (no network, no other files).
+
+The textured mesh in a 3D viewer (Google's <model-viewer>, its UMD build vendored from
+npm in pipeline/assets/model-viewer, inlined; the GLB inlined as base64 and handed to it as a
+blob URL), then the numbers a user checks: evaluation metrics, dimensions with their
+sigma, per-video scale and sigma, registration scores, unobserved surface, and the
+mask contact sheets (inlined JPEGs). The page records script errors in
+``window.reportErrors`` and sets ``data-viewer="loaded"`` on <body> once the model is
+shown (or ``"error"``), which the headless-browser test reads.
+The GLB is z up (board frame); glTF viewers are y up, hence ``orientation`` pitches it.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import re
+from dataclasses import dataclass, field
+
+Z_UP_TO_Y_UP = "0deg -90deg 0deg"  # model-viewer orientation: roll pitch yaw
+
+
+@dataclass
+class ReportData:
+    glb: bytes
+    viewer_js: str
+    title: str = "NeuralMeshing report"
+    evaluation: dict | None = None  # data/eval/metrics.json
+    dimensions: dict | None = None  # data/out/dimensions.json
+    scale: dict | None = None  # data/fused/scale.json
+    registration: dict | None = None  # data/register/transforms.json
+    mesh: dict | None = None  # data/metrics/mesh.json (coverage)
+    contact_sheets: dict[str, bytes] = field(default_factory=dict)  # video -> JPEG
+
+
+def _fmt(x, digits: int = 4) -> str:
+    if x is None:
+        return "–"
+    if isinstance(x, float):
+        return f"{x:.{digits}g}"
+    if isinstance(x, (list, tuple)):
+        return ", ".join(_fmt(v, digits) for v in x)
+    return html.escape(str(x))
+
+
+def table(header: list[str], rows: list[list]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{_fmt(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def evaluation_section(ev: dict) -> str:
+    rows = []
+    for mesh in ("textured", "vertex_colors"):
+        for key in ("masked", "frame"):
+            m = ev.get(mesh, {}).get(key)
+            if m:
+                rows.append([mesh, key, m["mae"], m["rmse"], m["psnr"], m["psnr_min_of_views"],
+                             ev[mesh].get("mask_iou_mean")])  # fmt: skip
+    p = ev.get("protocol", {})
+    out = (f"<p>{p.get('frames')} frames drawn (seed {p.get('seed')}) from "
+           f"{p.get('candidates')} candidates; protocol in pipeline/evaluate.py.</p>")  # fmt: skip
+    out += table(["mesh", "pixels", "MAE", "RMSE", "PSNR dB", "min PSNR dB", "mask IoU"], rows)
+    g = ev.get("geometry")
+    if g:
+        grows = [[k, g[k]["chamfer_mm"], g[k]["accuracy_mm"]["mean"], g[k]["completeness_mm"]
+                  ["mean"], g[k]["completeness_within"]] for k in ("textured", "vertex_colors")
+                 if k in g]  # fmt: skip
+        out += "<h3>Against the ground truth</h3>" + table(
+            ["mesh", "Chamfer mm", "accuracy mm", "completeness mm",
+             f"completeness ≤ {g['textured']['within_mm']:g} mm"], grows)  # fmt: skip
+        e, s = g.get("extents"), g.get("scale")
+        if e:
+            out += table(["", *e["axes"]], [["extents mm", *e["extents_mm"]],
+                                            ["truth mm", *e["gt_extents_mm"]],
+                                            ["error mm", *e["error_mm"]]])  # fmt: skip
+        if s:
+            out += f"<p>Scale error {100 * s['scale_error']:+.3f} % (camera centres).</p>"
+    return out
+
+
+def dimensions_section(d: dict) -> str:
+    rows = []
+    for box in ("upright", "oriented"):
+        if box in d:
+            b = d[box]
+            axes = b.get("axes", ["1", "2", "3"])
+            triples = zip(axes, b["extents_mm"], b["sigma_mm"], strict=True)
+            rows += [[box, a, e, s] for a, e, s in triples]
+    return table(["box", "axis", "extent mm", "σ mm"], rows)
+
+
+def scale_section(s: dict) -> str:
+    rows = [[v, x.get("scale"), x.get("scale_rel_sigma"), x.get("scaled")]
+            for v, x in s.get("videos", {}).items()]  # fmt: skip
+    return (f"<p>Reference video: {_fmt(s.get('reference'))}; fused relative σ "
+            f"{_fmt(s.get('fused_rel_sigma'))}.</p>"
+            + table(["video", "scale (m per SfM unit)", "relative σ", "scaled"], rows))
+
+
+def registration_section(r: dict) -> str:
+    keys = ["method", "hypothesis", "iou_mean", "iou_min", "fitness", "inlier_rmse_m",
+            "scale_ratio", "scale_ratio_sigma"]  # fmt: skip
+    rows = [[v, *[x.get(k) for k in keys], "; ".join(map(str, x.get("warnings") or []))]
+            for v, x in r.get("videos", {}).items()]  # fmt: skip
+    return table(["video", *keys, "warnings"], rows)
+
+
+def coverage_section(m: dict) -> str:
+    c = m.get("coverage") or {}
+    if not c:
+        return "<p>No coverage figures.</p>"
+    rows = [[k, 100 * v] for k, v in c.get("unobserved_by_direction", {}).items()]
+    return (f"<p>Surface seen by fewer than {c.get('min_views')} frames: "
+            f"{100 * c.get('unobserved_area_frac', 0):.3f} % of the area (film those sides "
+            "again if it is large).</p>" + table(["facing", "unobserved % of area"], rows))
+
+
+def _inline_script(js: str) -> str:
+    js = re.sub(r"//# sourceMappingURL=\S+\s*$", "", js)  # no map to fetch offline
+    return js.replace("</script", "<\\/script")
+
+
+PAGE_JS = """
+window.reportErrors = window.reportErrors || [];
+(function () {
+  const b64 = document.getElementById('glb-data').textContent.trim();
+  const bin = atob(b64), bytes = new Uint8Array(bin.length);
+  for (let i = 0; i < bin.length; i++) bytes[i] = bin.charCodeAt(i);
+  const url = URL.createObjectURL(new Blob([bytes], {type: 'model/gltf-binary'}));
+  const viewer = document.getElementById('viewer');
+  viewer.addEventListener('load', () => { document.body.dataset.viewer = 'loaded'; });
+  viewer.addEventListener('error', (e) => {
+    document.body.dataset.viewer = 'error';
+    window.reportErrors.push('viewer: ' + JSON.stringify(e.detail || {}));
+  });
+  viewer.src = url;
+})();
+"""
+
+CSS = """
+body { font-family: sans-serif; margin: 1.5em; color: #222; }
+model-viewer { width: 100%; height: 520px; background: #eef0f3; }
+table { border-collapse: collapse; margin: 0.5em 0 1em; }
+td, th { border: 1px solid #ccc; padding: 0.2em 0.6em; text-align: right; }
+th { background: #f3f3f3; } img.sheet { max-width: 100%; }
+"""
+
+
+def build_report(d: ReportData) -> str:
+    """The whole page as one string."""
+    parts = [("Mesh", '<model-viewer id="viewer" camera-controls touch-action="pan-y" '
+              f'orientation="{Z_UP_TO_Y_UP}" shadow-intensity="0" exposure="1" '
+              'alt="textured mesh"></model-viewer><p>Drag to orbit, scroll to zoom.</p>')]
+    if d.evaluation:
+        parts.append(("Rerender metrics", evaluation_section(d.evaluation)))
+    if d.dimensions:
+        parts.append(("Dimensions", dimensions_section(d.dimensions)))
+    if d.scale:
+        parts.append(("Scale per video", scale_section(d.scale)))
+    if d.registration:
+        parts.append(("Registration", registration_section(d.registration)))
+    if d.mesh:
+        parts.append(("Coverage", coverage_section(d.mesh)))
+    if d.contact_sheets:
+        sheets = "".join(
+            f"<h3>{html.escape(v)}</h3><img class='sheet' alt='contact sheet {html.escape(v)}' "
+            f"src='data:image/jpeg;base64,{base64.b64encode(b).decode()}'>"
+            for v, b in d.contact_sheets.items()
+        )  # fmt: skip
+        parts.append(("Mask contact sheets", sheets))
+    body = "".join(f"<h2>{html.escape(t)}</h2>\n{c}\n" for t, c in parts)
+    glb = base64.b64encode(d.glb).decode()
+    data = json.dumps({"evaluation": d.evaluation, "dimensions": d.dimensions})
+    data = data.replace("</", "<\\/")
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>{html.escape(d.title)}</title>
+<style>{CSS}</style>
+<script>window.reportErrors = [];
+window.addEventListener('error', (e) => window.reportErrors.push(String(e.message)));
+window.addEventListener('unhandledrejection', (e) => window.reportErrors.push(String(e.reason)));
+</script>
+<script>{_inline_script(d.viewer_js)}</script>
+</head><body data-viewer="pending">
+<h1>{html.escape(d.title)}</h1>
+{body}
+<script type="application/octet-stream" id="glb-data">{glb}</script>
+<script>{PAGE_JS}</script>
+<script type="application/json" id="report-data">{data}</script>
+</body></html>
+"""

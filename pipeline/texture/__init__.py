@@ -1,0 +1,1 @@
+"""UV atlas and texture baking of the decimated mesh (field colour or frames)."""

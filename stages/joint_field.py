@@ -1,0 +1,125 @@
+"""Stage `joint_field` (fan-in): one neural field on every registered video's frames.
+
+    python -m stages.joint_field --params params.yaml \\
+        --in-frames data/frames --in-sfm data/sfm --in-markers data/markers \\
+        --in-masks data/masks --in-register data/register/transforms.json \\
+        --in-fields data/fields \\
+        --out-field data/joint --out-log data/plots/joint_field.csv \\
+        --out-metrics data/metrics/joint_field.json [--work data/work/joint_field]
+
+World = the reference video's board frame (metres, z up): every other video's cameras
+are mapped there with the register stage's ``ref_from_video``. The object's region is
+the visual hull of all videos' masks (the table clip is off: the flipped video sees
+the bottom). Warm start: the reference video's field when its model has the same
+shape (``joint_field.warm_start``; the per-video fields normally use a shorter
+preset, and then the hull fit of all videos is the start). Training is the per-video
+`field` code as is, with the same resumable checkpoints (``--work``) and outputs
+(``read_field`` format).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.field.bounds import object_bounds
+from pipeline.field.config import config_dict, resolve_preset
+from pipeline.field.train import train_field
+from pipeline.io.fanin import load_registered_views, read_registration
+from pipeline.io.field import read_field, save_checkpoint
+from pipeline.params import BoundsParams, JointFieldParams, load_params
+from stages._common import run_stage, split_paths, stage_parser
+from stages.field import CHECKPOINT, CHECKPOINT_EVERY, cache_key, open_work, write_outputs
+
+STAGE = "joint_field"
+INPUTS = ["frames", "sfm", "markers", "masks", "register", "fields"]
+OUTPUTS = ["field", "log", "metrics"]
+DEFAULT_WORK = Path("data/work/joint_field")
+log = logging.getLogger(__name__)
+
+
+def warm_start_state(fields_root: Path, reference: str, cfg_dict: dict) -> tuple[dict, dict] | None:
+    """(model state, info) of the reference video's field when its model config equals
+    the joint one in every key that shapes the network; None otherwise (logged)."""
+    try:
+        state, info = read_field(fields_root / reference)
+    except Exception as err:  # an unreadable field only costs the warm start
+        log.warning("joint_field: no warm start (%s)", err)
+        return None
+    theirs = state.get("config", {})
+    shape_keys = [k for k in theirs if k in cfg_dict and not _is_schedule_key(k)]
+    if any(theirs[k] != cfg_dict[k] for k in shape_keys):
+        log.info("joint_field: warm start skipped (the reference field %s has another "
+                 "model shape, e.g. another preset); starting from the hull of all videos",
+                 reference)  # fmt: skip
+        return None
+    return state["model"], info
+
+
+def _is_schedule_key(key: str) -> bool:
+    """Config keys that only steer training, not the network's shape."""
+    shape = {"n_levels", "n_features_per_level", "log2_table_size", "base_resolution",
+             "max_resolution", "hidden_dim", "hidden_layers", "geo_feat_dim", "color_hidden_dim",
+             "color_hidden_layers", "dir_encoding", "sh_degree"}  # fmt: skip
+    return key not in shape
+
+
+def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=None) -> None:
+    field: JointFieldParams = params["joint_field"]
+    bounds_params: BoundsParams = params["bounds"]
+    t0 = time.perf_counter()
+    torch.set_flush_denormal(True)
+    reg = read_registration(Path(inputs["register"]))
+    roots = {k: Path(inputs[k]) for k in ("frames", "sfm", "markers", "masks")}
+    views, counts = load_registered_views(roots, reg)
+    cfg = resolve_preset(field)
+    cfg_dict = config_dict(cfg)
+    warm = warm_start_state(Path(inputs["fields"]), reg.reference, cfg_dict) if field.warm_start \
+        else None  # fmt: skip
+    # The reference's table clip would cut the bottom the other videos see.
+    joint_bounds = bounds_params.model_copy(update={"clip_table": False})
+    bounds = object_bounds(
+        [v.mask for v in views], [v.intrinsics for v in views],
+        np.stack([v.cam_from_world for v in views]), joint_bounds, board_frame=True,
+        occupancy_resolution=cfg.occupancy_resolution,
+        unit_from_world=None if warm is None else np.asarray(warm[1]["unit_from_world"], float),
+    )  # fmt: skip
+    work = Path(inputs.get("work") or DEFAULT_WORK)
+    key = cache_key(views, field, joint_bounds)
+    resume = open_work(work, key)
+    t_train = time.perf_counter()
+    result = train_field(
+        views, bounds.unit_from_world, field, occupancy_init=bounds.occupancy,
+        device=field.device, resume=resume, init_model_state=None if warm is None else warm[0],
+        checkpoint_every=CHECKPOINT_EVERY,
+        on_checkpoint=lambda state: save_checkpoint(work / CHECKPOINT, state),
+    )  # fmt: skip
+    train_s = time.perf_counter() - t_train
+    save_checkpoint(work / CHECKPOINT, result.state)
+    write_outputs(outputs, result, bounds, cfg_dict=cfg_dict, field=field, views=views,
+                  scaled=True, video="joint", key=key, resumed=resume is not None,
+                  times={"train": train_s, "stage": time.perf_counter() - t0},
+                  extra_info={"reference": reg.reference, "views_per_video": counts,
+                              "warm_start": warm is not None})  # fmt: skip
+
+
+def cli(argv: list[str] | None = None) -> int:
+    parser = stage_parser(__doc__.splitlines()[0], INPUTS, OUTPUTS)
+    parser.add_argument("--work", type=Path, default=None,
+                        help=f"checkpoint cache (default {DEFAULT_WORK})")  # fmt: skip
+    args = parser.parse_args(argv)
+    ins, outs = split_paths(args)
+    ins["work"] = args.work
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(message)s")
+    return run_stage(STAGE, None,
+                     lambda: main(load_params(args.params, "joint_field", "bounds"), ins, outs))
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

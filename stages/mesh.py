@@ -1,0 +1,119 @@
+"""Stage `mesh` (fan-in): the complete mesh from the joint field, its size and coverage.
+
+    python -m stages.mesh --params params.yaml --in-field data/joint \\
+        --in-sfm data/sfm --in-markers data/markers \\
+        --in-register data/register/transforms.json --in-scale data/fused/scale.json \\
+        --out-mesh data/out/mesh.ply --out-coverage data/out/coverage.npy \\
+        --out-dimensions data/out/dimensions.json --out-metrics data/metrics/mesh.json
+
+Marching cubes at ``mesh.resolution`` over the joint field's region, largest
+component, closed (checked), vertex colours by the paper's opposite-normal query, in
+metres in the reference video's board frame. ``coverage.npy``: int32 [V], how many
+frames (all videos, unoccluded, facing) see each vertex, in mesh.ply's vertex order;
+the metrics report the surface seen by fewer than ``mesh.coverage_views`` frames and
+where it faces. ``dimensions.json``: extents in mm with the fused scale's sigma.
+Only `mesh` params are read, so a resolution sweep reruns this stage and what follows.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.dimensions import coverage_report, object_dimensions
+from pipeline.errors import ReconstructionError
+from pipeline.field.extract import extract_mesh, mesh_stats
+from pipeline.field.model import NeuSField
+from pipeline.io.atomic import atomic_file, read_json, write_json
+from pipeline.io.fanin import read_registration
+from pipeline.io.field import read_field, write_ply
+from pipeline.io.stage_inputs import read_cameras, read_stage_json
+from pipeline.params import MeshParams, load_params
+from pipeline.render.compare import view_counts
+from stages._common import run_stage, split_paths, stage_parser
+from stages.partial_mesh import pick_device
+
+STAGE = "mesh"
+INPUTS = ["field", "sfm", "markers", "register", "scale"]
+OUTPUTS = ["mesh", "coverage", "dimensions", "metrics"]
+
+
+def reference_cameras(sfm_root: Path, markers_root: Path, ref_from_video: dict) -> tuple:
+    """(intrinsics list, cam_from_ref [C, 4, 4]) of every registered frame of every video."""
+    intrinsics, cfw = [], []
+    for video, rfv in ref_from_video.items():
+        cams = read_cameras(sfm_root / video)
+        marker = read_stage_json(markers_root / f"{video}.json", "marker")
+        cams = cams.transformed(np.asarray(marker["world_from_sfm"], float), units="m")
+        video_from_ref = np.linalg.inv(rfv)
+        for i in range(len(cams)):
+            intrinsics.append(cams.intrinsics_of(i))
+            cfw.append(cams.cam_from_world[i] @ video_from_ref)
+    return intrinsics, np.stack(cfw)
+
+
+def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=None) -> None:
+    p: MeshParams = params["mesh"]
+    t0 = time.perf_counter()
+    state, info = read_field(Path(inputs["field"]))
+    model = NeuSField.from_state(state).to(pick_device(p.device)).eval()
+    occ, plane = state.get("occupancy"), state.get("keep_plane_unit")
+    mesh = extract_mesh(model, np.asarray(info["unit_from_world"], float), p.resolution,
+                        occupancy=None if occ is None else np.asarray(occ, bool),
+                        keep_plane=None if plane is None else np.asarray(plane, float),
+                        color=p.color, fixed_dir=np.asarray(p.fixed_dir, float))  # fmt: skip
+    stats = mesh_stats(mesh)
+    if not stats["closed"]:
+        raise ReconstructionError(
+            "the joint field's mesh is not closed (marching cubes gave non-manifold edges): "
+            "retrain the joint field or change mesh.resolution"
+        )
+    t_mesh = time.perf_counter() - t0
+    reg = read_registration(Path(inputs["register"]))
+    intrinsics, cfw = reference_cameras(Path(inputs["sfm"]), Path(inputs["markers"]),
+                                        reg.ref_from_video)  # fmt: skip
+    counts = view_counts(mesh.vertices_m, mesh.normals, mesh.vertices_m, mesh.faces,
+                         intrinsics, cfw, offset=0.5 * mesh.voxel_m)  # fmt: skip
+    coverage = coverage_report(mesh.vertices_m, mesh.faces, mesh.normals, counts,
+                               p.coverage_views)  # fmt: skip
+    scale = read_json(Path(inputs["scale"]))
+    dims = object_dimensions(mesh.vertices_m, float(scale["fused_rel_sigma"]), mesh.voxel_m)
+    metrics = {**stats, "resolution": p.resolution, "color": p.color, "reference": reg.reference,
+               "n_cameras": len(cfw), "coverage": coverage,
+               "dimensions_mm": dims["upright"]["extents_mm"],
+               "mesh_s": round(t_mesh, 2),
+               "wall_s": round(time.perf_counter() - t0, 2)}  # fmt: skip
+    write_all(outputs, mesh, counts, dims, metrics)
+    print(f"mesh: {stats['faces']} faces, closed {stats['closed']}, upright extents "
+          f"{dims['upright']['extents_mm']} mm (+- {dims['upright']['sigma_mm']}), "
+          f"unobserved {100 * coverage['unobserved_area_frac']:.1f} % of the area",
+          file=sys.stderr)  # fmt: skip
+
+
+def write_all(outputs: dict[str, Path], mesh, counts: np.ndarray, dims: dict, metrics: dict):
+    """Every output or none (a failure removes what was written)."""
+    paths = [Path(outputs[k]) for k in OUTPUTS]
+    try:
+        write_ply(outputs["mesh"], mesh.vertices_m, mesh.faces, mesh.colors, mesh.normals)
+        with atomic_file(outputs["coverage"], "wb") as f:
+            np.save(f, counts.astype(np.int32))
+        write_json(outputs["dimensions"], dims)
+        write_json(outputs["metrics"], metrics)
+    except BaseException:
+        for path in paths:
+            path.unlink(missing_ok=True)
+        raise
+
+
+def cli(argv: list[str] | None = None) -> int:
+    parser = stage_parser(__doc__.splitlines()[0], INPUTS, OUTPUTS)
+    args = parser.parse_args(argv)
+    ins, outs = split_paths(args)
+    return run_stage(STAGE, None, lambda: main(load_params(args.params, "mesh"), ins, outs))
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

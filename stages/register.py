@@ -1,0 +1,163 @@
+"""Stage `register` (fan-in): every video's partial mesh onto the reference video's.
+
+    python -m stages.register --params params.yaml --in-partial data/partial \\
+        --in-masks data/masks --in-frames data/frames --in-sfm data/sfm \\
+        --in-markers data/markers --in-scale data/fused/scale.json \\
+        --out-register data/register/transforms.json --out-metrics data/metrics/register.json
+
+Automatic by default (FPFH + RANSAC hypotheses, ICP, silhouette-IoU validation: see
+pipeline/register/pair.py); a video with point pairs in ``register.points`` starts from
+them instead. A registration that fails validation, or whose relative scale disagrees
+past ``register.max_scale_disagreement``, is an error naming the video; nothing is written.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.errors import InputError, ReconstructionError
+from pipeline.io.atomic import write_json
+from pipeline.io.field import read_ply
+from pipeline.io.masks import read_masks
+from pipeline.io.stage_inputs import read_cameras, read_frames, read_stage_json
+from pipeline.params import RegisterParams, load_params
+from pipeline.register import PairResult, PartialMesh, VideoSide, ViewSet, register_pair
+from pipeline.scale import combined_rel_sigma, video_scale
+from stages._common import run_stage, split_paths, stage_parser
+
+STAGE = "register"
+INPUTS = ["partial", "masks", "frames", "sfm", "markers", "scale"]
+OUTPUTS = ["register", "metrics"]
+
+
+def load_side(inputs: dict[str, Path], video: str, p: RegisterParams) -> VideoSide:
+    """A video's partial mesh and a few validation views (metric board frame)."""
+    verts, faces, colors = read_ply(Path(inputs["partial"]) / f"{video}.ply")
+    marker = read_stage_json(Path(inputs["markers"]) / f"{video}.json", "marker")
+    if not marker.get("scaled", False):
+        raise InputError(f"video {video!r} has no metric scale (marker stage): rerun the scale "
+                         "stage, which names the problem", video=video)  # fmt: skip
+    cams = read_cameras(Path(inputs["sfm"]) / video)
+    cams = cams.transformed(np.asarray(marker["world_from_sfm"], float), units="m")
+    _, kept = read_frames(Path(inputs["frames"]) / video)
+    _, masks = read_masks(Path(inputs["masks"]) / video)
+    names = [f["name"] for f in kept if f["name"] in cams.names and f["name"] in masks]
+    if len(names) < 2:
+        raise InputError(f"video {video!r}: only {len(names)} frames have a camera and a usable "
+                         "mask: registration cannot be validated", video=video)  # fmt: skip
+    cams = cams.subset(names)
+    intrinsics = [cams.intrinsics_of(i) for i in range(len(names))]
+    views = ViewSet.build(intrinsics, cams.cam_from_world, [masks[n] for n in names], p.n_views,
+                          p.render_max_side_px)  # fmt: skip
+    photo = None
+    if p.photo_max_side_px > 0:
+        images = [read_grey(Path(inputs["frames"]) / video / "images" / n) for n in names]
+        photo = ViewSet.build(intrinsics, cams.cam_from_world, [masks[n] for n in names],
+                              p.n_views, p.photo_max_side_px, images=images)  # fmt: skip
+    return VideoSide(video, PartialMesh(verts, faces, colors), views, photo)
+
+
+def read_grey(path: Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise InputError(f"cannot read frame {path}: rerun the frames stage")
+    return image
+
+
+def entry(result: PairResult, sigma: float, p: RegisterParams) -> dict:
+    """transforms.json's record of one registered video; scale checks (error / warning)."""
+    best, video = result.best, result.video
+    off = abs(result.scale_ratio - 1.0)
+    if off > p.max_scale_disagreement:
+        raise ReconstructionError(
+            f"video {video!r}: after registration its mesh is {result.scale_ratio:.4f} x the "
+            f"reference's size (markers' sigma {100 * sigma:.3f} %, limit "
+            f"register.max_scale_disagreement {p.max_scale_disagreement}): one of the boards "
+            "was measured wrong (check marker.board.square_m, the printout's scale) or the "
+            "registration is wrong", video=video)  # fmt: skip
+    warnings = []
+    if sigma > 0 and off > 3 * sigma:
+        warnings.append(f"scale ratio {result.scale_ratio:.5f} is {off / sigma:.1f} sigma from 1 "
+                        f"(sigma {100 * sigma:.3f} %)")  # fmt: skip
+    return {
+        "ref_from_video": np.asarray(best.ref_from_video).tolist(),
+        "method": result.method, "hypothesis": best.label,
+        "iou_mean": best.iou_mean, "iou_min": best.iou_min,
+        "iou_ref_in_video": best.iou_ref_in_video, "iou_video_in_ref": best.iou_video_in_ref,
+        "color_corr": best.color_corr, "fitness": best.fitness,
+        "inlier_rmse_m": best.inlier_rmse_m, "scale_ratio": result.scale_ratio,
+        "scale_ratio_sigma": sigma, "points_rms_m": result.points_rms_m,
+        "warnings": warnings, "wall_s": round(result.wall_s, 2),
+        "hypotheses": [h.to_dict() for h in result.hypotheses],
+    }  # fmt: skip
+
+
+def reference_entry() -> dict:
+    return {"ref_from_video": np.eye(4).tolist(), "method": "reference", "hypothesis": None,
+            "iou_mean": None, "iou_min": None, "fitness": None, "inlier_rmse_m": None,
+            "scale_ratio": 1.0, "scale_ratio_sigma": 0.0, "warnings": [],
+            "hypotheses": []}  # fmt: skip
+
+
+def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=None) -> None:
+    p: RegisterParams = params["register"]
+    fused = read_stage_json(Path(inputs["scale"]), "fused scale")
+    ref, order = fused["reference"], list(fused["videos"])
+    unknown = sorted(set(p.points) - set(order) - {ref})
+    if unknown:
+        raise InputError(f"register.points names unknown video(s) {', '.join(unknown)} "
+                         f"(videos: {', '.join(order)})")  # fmt: skip
+    scales = {v: video_scale(v, d) for v, d in fused["videos"].items()}
+    ref_side = load_side(inputs, ref, p)
+    videos = {ref: reference_entry()}
+    for vid in order:
+        if vid == ref:
+            continue
+        pairs = [(np.array(q.ref), np.array(q.video)) for q in p.points.get(vid, [])]
+        result = register_pair(ref_side, load_side(inputs, vid, p), p, pairs or None)
+        videos[vid] = entry(result, combined_rel_sigma(scales[ref], scales[vid]), p)
+        e = videos[vid]
+        print(f"register[{vid}]: {e['method']} ({e['hypothesis']}), IoU {e['iou_mean']:.3f} "
+              f"(min {e['iou_min']:.3f}), colour {e['color_corr']}, scale ratio "
+              f"{e['scale_ratio']:.5f}, {len(e['hypotheses'])} hypotheses, {e['wall_s']} s"
+              + "".join(f"\n  warning: {w}" for w in e["warnings"]), file=sys.stderr)
+    write_outputs(outputs, {"reference": ref, "videos": videos})
+
+
+def metrics_of(data: dict) -> dict:
+    keys = ("iou_mean", "iou_min", "color_corr", "fitness", "inlier_rmse_m", "scale_ratio",
+            "scale_ratio_sigma")  # fmt: skip
+    return {"reference": data["reference"],
+            "videos": {v: {k: e.get(k) for k in keys} | {"method": e["method"],
+                                                          "warnings": len(e["warnings"])}
+                       for v, e in data["videos"].items()}}  # fmt: skip
+
+
+def write_outputs(outputs: dict[str, Path], data: dict) -> None:
+    """Both files or neither (everything is computed before either is written)."""
+    metrics = metrics_of(data)
+    write_json(outputs["register"], data)
+    try:
+        write_json(outputs["metrics"], metrics)
+    except BaseException:
+        Path(outputs["register"]).unlink(missing_ok=True)
+        raise
+
+
+def cli(argv: list[str] | None = None) -> int:
+    parser = stage_parser(__doc__.splitlines()[0], INPUTS, OUTPUTS)
+    args = parser.parse_args(argv)
+    ins, outs = split_paths(args)
+
+    def go() -> None:
+        main(load_params(args.params, "register"), ins, outs)
+
+    return run_stage(STAGE, None, go)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

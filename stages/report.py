@@ -1,0 +1,67 @@
+"""Stage `report` (fan-in): data/out/report.html, one self-contained page for the user.
+
+    python -m stages.report --params params.yaml \\
+        --in-textured data/out/textured --in-eval data/eval/metrics.json \\
+        --in-dimensions data/out/dimensions.json --in-scale data/fused/scale.json \\
+        --in-register data/register/transforms.json --in-mesh_metrics data/metrics/mesh.json \\
+        --in-masks data/masks --in-viewer pipeline/assets/model-viewer/model-viewer-umd.min.js \\
+        --out-report data/out/report.html
+
+The textured GLB in an offline 3D viewer, the evaluation, dimensions, per-video scale
+and sigma, registration scores, unobserved surface and the mask contact sheets
+(pipeline/report.py). Every video of the registration must have its contact sheet.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from pipeline.errors import InputError
+from pipeline.io.atomic import atomic_file
+from pipeline.io.stage_inputs import read_stage_json
+from pipeline.report import ReportData, build_report
+from stages._common import run_stage, split_paths, stage_parser
+
+STAGE = "report"
+INPUTS = ["textured", "eval", "dimensions", "scale", "register", "mesh_metrics", "masks",
+          "viewer"]  # fmt: skip
+OUTPUTS = ["report"]
+
+
+def _read_bytes(path: Path, what: str) -> bytes:
+    if not path.is_file():
+        raise InputError(f"{what} {path} not found: run the stage that writes it")
+    return path.read_bytes()
+
+
+def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=None) -> None:
+    register = read_stage_json(Path(inputs["register"]), "registration")
+    videos = [register["reference"]] + [v for v in register["videos"] if v != register["reference"]]
+    sheets = {v: _read_bytes(Path(inputs["masks"]) / v / "contact_sheet.jpg", "contact sheet")
+              for v in videos}  # fmt: skip
+    data = ReportData(
+        glb=_read_bytes(Path(inputs["textured"]) / "mesh.glb", "textured mesh"),
+        viewer_js=_read_bytes(Path(inputs["viewer"]), "3D viewer script").decode("utf-8"),
+        evaluation=read_stage_json(Path(inputs["eval"]), "evaluation metrics"),
+        dimensions=read_stage_json(Path(inputs["dimensions"]), "dimensions"),
+        scale=read_stage_json(Path(inputs["scale"]), "scale"),
+        registration=register,
+        mesh=read_stage_json(Path(inputs["mesh_metrics"]), "mesh metrics"),
+        contact_sheets=sheets,
+    )
+    page = build_report(data)
+    with atomic_file(outputs["report"]) as f:
+        f.write(page)
+    print(f"report: {outputs['report']} ({len(page) / 1e6:.1f} MB)", file=sys.stderr)
+
+
+def cli(argv: list[str] | None = None) -> int:
+    parser = stage_parser(__doc__.splitlines()[0], INPUTS, OUTPUTS)
+    args = parser.parse_args(argv)
+    ins, outs = split_paths(args)
+    return run_stage(STAGE, None, lambda: main({}, ins, outs))
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

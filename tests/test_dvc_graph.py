@@ -1,0 +1,93 @@
+"""dvc.yaml against the code: every stage's command names its module's inputs and outputs,
+and its deps cover every project file the module imports (else editing that file would
+not rerun the stage: a stale result that DVC calls up to date)."""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+
+from tests._shared import REPO
+
+STAGES = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+# Plumbing that never changes a result: errors, atomic writes, argument parsing, and the
+# params models (the values a stage reads are tracked through its `params:` keys).
+PLUMBING = {"pipeline/errors.py", "pipeline/io/atomic.py", "pipeline/params.py",
+            "stages/_common.py"}  # fmt: skip
+
+
+def _module_file(name: str) -> Path | None:
+    parts = name.split(".")
+    if parts[0] not in ("pipeline", "stages"):
+        return None
+    base = REPO.joinpath(*parts)
+    if (base / "__init__.py").exists():
+        return base / "__init__.py"
+    return base.with_suffix(".py") if base.with_suffix(".py").exists() else None
+
+
+def _imports(path: Path) -> set[str]:
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+            names |= {f"{node.module}.{a.name}" for a in node.names}  # submodules
+    return names
+
+
+def project_files(module: str) -> set[Path]:
+    """The project's .py files that ``module`` imports, transitively (itself included)."""
+    todo, seen = [module], set()
+    while todo:
+        name = todo.pop()
+        path = _module_file(name)
+        if path is None or path in seen:
+            continue
+        seen.add(path)
+        parts = name.split(".")
+        todo += [".".join(parts[:i]) for i in range(1, len(parts))]  # parent packages run too
+        todo += sorted(_imports(path))
+    return {p for p in seen if str(p.relative_to(REPO)) not in PLUMBING and not _inert(p)}
+
+
+def _inert(path: Path) -> bool:
+    """A package file with only a docstring and constants runs no code worth a rerun."""
+    body = ast.parse(path.read_text()).body
+    return path.name == "__init__.py" and all(
+        isinstance(n, (ast.Expr, ast.Assign)) and isinstance(n.value, ast.Constant) for n in body
+    )
+
+
+def _body(name: str) -> dict:
+    stage = STAGES[name]
+    return stage["do"] if "do" in stage else stage
+
+
+@pytest.mark.parametrize("name", sorted(STAGES))
+def test_stage_command_matches_entry_point(name):
+    body = _body(name)
+    module = importlib.import_module(f"stages.{name}")
+    cmd = body["cmd"]
+    assert f"python -m stages.{name} " in cmd
+    assert set(re.findall(r"--in-(\w+)", cmd)) == set(module.INPUTS)
+    assert set(re.findall(r"--out-(\w+)", cmd)) == set(module.OUTPUTS)
+
+
+@pytest.mark.parametrize("name", sorted(STAGES))
+def test_stage_deps_cover_the_code_it_imports(name):
+    deps = [d for d in _body(name)["deps"] if d.startswith(("pipeline/", "stages/"))]
+    for dep in deps:
+        assert (REPO / dep).exists(), f"{name}: dep {dep} does not exist"
+    covered = [REPO / d for d in deps]
+    missing = sorted(
+        str(p.relative_to(REPO)) for p in project_files(f"stages.{name}")
+        if not any(p == c or c in p.parents for c in covered)
+    )  # fmt: skip
+    assert not missing, f"dvc.yaml stage {name} lacks deps: {missing}"

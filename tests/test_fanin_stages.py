@@ -1,0 +1,117 @@
+"""Fan-in stages joint_field and mesh on the demo capture with ground-truth cameras, masks
+and registration: the joint field of both placements gives the whole object, bottom
+included, in metres in the reference (upright) board frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.io.atomic import read_json, write_json
+from pipeline.io.capture import read_ground_truth
+from pipeline.io.fanin import load_registered_views, read_registration
+from pipeline.io.field import read_field, read_ply
+from pipeline.params import BoundsParams, JointFieldParams, MeshParams
+from pipeline.render.compare import distances_to_mesh, surface_samples
+from stages import joint_field as joint_stage
+from stages import mesh as mesh_stage
+from tests._gt_workspace import build_workspace
+from tests._shared import REPO
+
+DEMO = REPO / "data" / "capture" / "ground_truth.json"
+VIDEOS = ("upright", "flipped")
+JOINT = JointFieldParams(preset="quick", device="cpu", steps=800)
+
+
+@pytest.fixture(scope="module")
+def fan(tmp_path_factory):
+    if not DEMO.exists():
+        pytest.skip("demo capture data/capture absent")
+    gt = read_ground_truth(DEMO)
+    root = tmp_path_factory.mktemp("fan")
+    roots = {k: root / k for k in ("frames", "sfm", "markers", "masks", "fields")}
+    for d in roots.values():
+        d.mkdir()
+    for v in VIDEOS:
+        ws = build_workspace(gt, v, root / "ws" / v, max_side_px=320, every=2)
+        (roots["frames"] / v).symlink_to(ws.inputs["frames"])
+        (roots["sfm"] / v).symlink_to(ws.inputs["sfm"])
+        (roots["masks"] / v).symlink_to(ws.inputs["masks"])
+        (roots["markers"] / f"{v}.json").symlink_to(ws.inputs["marker"])
+    wfo = {v: gt.videos[v].world_from_object for v in VIDEOS}
+    reg = {"reference": "upright", "videos": {
+        v: {"ref_from_video": wfo["upright"] @ np.linalg.inv(wfo[v]), "method": "ground_truth"}
+        for v in VIDEOS}}  # fmt: skip
+    write_json(root / "transforms.json", reg)
+    write_json(root / "scale.json", {"reference": "upright", "fused_rel_sigma": 0.002})
+    inputs = {**roots, "register": root / "transforms.json", "scale": root / "scale.json",
+              "work": root / "work"}  # fmt: skip
+    out = {"field": root / "joint", "log": root / "joint.csv", "metrics": root / "joint.json"}
+    joint_stage.main({"joint_field": JOINT, "bounds": BoundsParams()}, inputs, out)
+    mesh_out = {"mesh": root / "out/mesh.ply", "coverage": root / "out/coverage.npy",
+                "dimensions": root / "out/dimensions.json", "metrics": root / "mesh.json"}
+    mesh_in = {**inputs, "field": out["field"]}
+    mesh_stage.main({"mesh": MeshParams(resolution=128, device="cpu")}, mesh_in, mesh_out)
+    return gt, root, inputs, out, mesh_out
+
+
+def test_views_are_mapped_into_the_reference_frame(fan):
+    gt, _, inputs, _, _ = fan
+    views, counts = load_registered_views(inputs, read_registration(inputs["register"]))
+    assert set(counts) == set(VIDEOS) and sum(counts.values()) == len(views)
+    # a flipped-video camera in the reference frame = the GT pose composed with the flip
+    v = next(x for x in views if x.video == "flipped")
+    gt_f, gt_u = gt.videos["flipped"], gt.videos["upright"]
+    i = int(v.name.split("_")[-1].split(".")[0])
+    object_from_cam = np.linalg.inv(gt_f.world_from_object) @ gt_f.world_from_cam[i]
+    expected = np.linalg.inv(gt_u.world_from_object @ object_from_cam)
+    np.testing.assert_allclose(v.cam_from_world, expected, atol=1e-9)
+
+
+def test_joint_mesh_is_the_whole_object_in_metres(fan):
+    gt, root, _, out, mesh_out = fan
+    verts, faces, colors = read_ply(mesh_out["mesh"])
+    truth = gt.object_mesh("upright")
+    pts, _ = surface_samples(truth.vertices, truth.triangles, 20000)
+    completeness = distances_to_mesh(pts, verts, faces)  # [N] m, GT surface -> mesh
+    accuracy = distances_to_mesh(verts, truth.vertices, truth.triangles)
+    # quick preset at 320 x 240 (1000 steps gave 0.6 mm each way, 400 steps 1.3 mm)
+    assert accuracy.mean() < 0.0015 and completeness.mean() < 0.0015
+    # both placements together: the bottom, never seen upright, is there (no table
+    # clip: alone, the upright video's hull reaches ~2.5 cm below the table)
+    bottom = pts[:, 2] < 1e-4
+    assert bottom.sum() > 1000 and (completeness[bottom] < 0.002).mean() > 0.85
+    m = read_json(mesh_out["metrics"])
+    assert m["closed"] and colors is not None
+    state, info = read_field(out["field"])
+    assert info["reference"] == "upright" and set(info["views_per_video"]) == set(VIDEOS)
+    assert state["keep_plane_unit"] is None
+
+
+def test_coverage_and_dimensions(fan):
+    gt, _, _, _, mesh_out = fan
+    verts, _, _ = read_ply(mesh_out["mesh"])
+    counts = np.load(mesh_out["coverage"])
+    assert counts.shape == (len(verts),) and counts.dtype == np.int32
+    m = read_json(mesh_out["metrics"])["coverage"]
+    assert m["unobserved_area_frac"] < 0.05  # two placements see nearly everything
+    assert np.median(counts) >= 5
+    dims = read_json(mesh_out["dimensions"])
+    got = np.array(dims["upright"]["extents_mm"]) / 1000
+    # the demo box: 70 x 50 x 110 mm, turned about z in the board frame; a quick field's
+    # few stray vertices make the bounding boxes a little larger
+    np.testing.assert_allclose(got, [0.070, 0.050, 0.110], atol=0.012)
+    sigma = np.array(dims["upright"]["sigma_mm"]) / 1000
+    assert np.all(sigma >= got * 0.002 - 1e-9)  # at least the scale's share
+
+
+def test_dimensions_of_a_turned_box_are_exact():
+    from pipeline.dimensions import object_dimensions
+    from pipeline.geometry import rotation_from_axis_angle
+
+    corners = np.array([[x, y, z] for x in (0, 0.07) for y in (0, 0.05) for z in (0, 0.11)])
+    rot = rotation_from_axis_angle([0, 0, 1], 0.7)
+    d = object_dimensions(corners @ rot.T + [0.2, 0.03, 0.0], rel_sigma=0.01)
+    np.testing.assert_allclose(d["upright"]["extents_mm"], [70, 50, 110], atol=1e-3)
+    np.testing.assert_allclose(sorted(d["oriented"]["extents_mm"]), [50, 70, 110], atol=1e-3)
+    np.testing.assert_allclose(d["upright"]["sigma_mm"], [0.7, 0.5, 1.1], atol=1e-3)

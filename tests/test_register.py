@@ -1,0 +1,237 @@
+"""Fan-in stages `scale` and `register` against the demo capture's ground truth.
+
+Partial meshes are the ground-truth object placed in each video's board frame (fine,
+vertex-coloured, its face on the table included like the field's flat cut); the validation
+views are the ground-truth cameras and masks. The true ref_from_video is
+world_from_object(ref) @ inv(world_from_object(video)).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from pipeline.cameras import Intrinsics
+from pipeline.errors import InputError, ParamsError, ReconstructionError
+from pipeline.geometry import make_transform, rotation_angle_deg, transform_points
+from pipeline.io.atomic import read_json, write_json
+from pipeline.io.capture import read_ground_truth
+from pipeline.io.field import write_ply
+from pipeline.params import RegisterParams, ScaleParams
+from pipeline.register import PartialMesh, VideoSide, register_pair
+from pipeline.register.align import from_point_pairs, table_contact
+from pipeline.register.synthetic import dense_colored, gt_views
+from pipeline.register.validate import Silhouettes
+from pipeline.scale import fuse_scales
+from pipeline.synth.scene import make_box
+from stages import register as register_stage
+from stages import scale as scale_stage
+from tests._gt_workspace import build_workspace
+from tests._shared import REPO
+
+P = RegisterParams()
+EDGE_M = 0.003
+
+
+@pytest.fixture(scope="module")
+def gt():
+    return read_ground_truth(REPO / "data/capture/ground_truth.json")
+
+
+@pytest.fixture(scope="module")
+def truth(gt):
+    a, b = gt.videos["upright"], gt.videos["flipped"]
+    return a.world_from_object @ np.linalg.inv(b.world_from_object)
+
+
+@pytest.fixture(scope="module")
+def sides(gt):
+    return {v: VideoSide(v, dense_colored(gt.object_mesh(v), EDGE_M),
+                         gt_views(gt, v, P.n_views, P.render_max_side_px))
+            for v in gt.videos}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def auto(sides):
+    return register_pair(sides["upright"], sides["flipped"], P)
+
+
+def errors(t: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(rotation deg, translation mm) between two ref_from_video."""
+    rot = rotation_angle_deg(t[:3, :3] @ truth[:3, :3].T)
+    return rot, 1000 * float(np.linalg.norm(t[:3, 3] - truth[:3, 3]))
+
+
+def test_auto_finds_the_flip(auto, truth):
+    assert rotation_angle_deg(truth[:3, :3]) > 150  # the demo really is a flip
+    rot, tr = errors(auto.best.ref_from_video, truth)
+    assert rot <= 2.0 and tr <= 2.0, (rot, tr, auto.best.label)
+    assert auto.best.iou_mean > 0.95 and auto.method == "auto"
+    # the box's sides fit turned about its axes as well: its print (colours) decides
+    assert len(auto.hypotheses) >= 2
+    assert auto.best.color_corr > 0.8 > max(h.color_corr or 0 for h in auto.hypotheses[1:])
+    assert abs(auto.scale_ratio - 1) < 0.003
+
+
+def test_upright_onto_itself_after_a_large_turn(sides):
+    """A video's mesh turned 150 deg about a tilted axis (and its cameras with it)."""
+    side = sides["upright"]
+    axis = np.radians(150) * np.array([0.6, 0.0, 0.8])
+    r = o3d.geometry.get_rotation_matrix_from_axis_angle(axis)
+    moved_from_video = make_transform(r, [0.05, -0.02, 0.1])
+    mesh = PartialMesh(transform_points(moved_from_video, side.mesh.vertices), side.mesh.faces,
+                       side.mesh.colors)  # fmt: skip
+    v = side.views
+    views = type(v)(v.intrinsics, v.cam_from_world @ np.linalg.inv(moved_from_video), v.masks)
+    # no table under the turned copy: only the feature matching and ICP are tested here
+    p = P.model_copy(update={"table_contact": False, "table_cut_m": -1.0})
+    res = register_pair(side, VideoSide("moved", mesh, views), p)
+    rot, tr = errors(res.best.ref_from_video, np.linalg.inv(moved_from_video))
+    assert rot <= 2.0 and tr <= 2.0, (rot, tr)
+
+
+def test_other_object_is_rejected(gt, sides):
+    """A box of other proportions where the flipped video saw the demo box."""
+    other = dense_colored(make_box((0.09, 0.045, 0.075)).transformed(
+        gt.videos["flipped"].world_from_object), EDGE_M)  # fmt: skip
+    with pytest.raises(ReconstructionError, match="flipped.*(overlap|failed)") as err:
+        register_pair(sides["upright"], VideoSide("flipped", other, sides["flipped"].views), P)
+    assert err.value.video == "flipped"
+
+
+def test_sphere_is_rejected(gt, sides):
+    centre = gt.videos["flipped"].world_from_object[:3, 3] + [0, 0, -0.05]
+    s = o3d.geometry.TriangleMesh.create_sphere(0.05, 40).translate(centre)
+    mesh = PartialMesh(np.asarray(s.vertices), np.asarray(s.triangles), None)
+    with pytest.raises(ReconstructionError, match="flipped"):
+        register_pair(sides["upright"], VideoSide("flipped", mesh, sides["flipped"].views), P)
+
+
+def test_manual_points_agree_with_auto(gt, sides, auto, truth):
+    corners = np.array([[0, 0, 0], [0.07, 0, 0.11], [0.07, 0.05, 0], [0, 0.05, 0.11]])
+    corners = corners - [0.035, 0.025, 0]  # make_box is centred in x, y
+    a, b = gt.videos["upright"].world_from_object, gt.videos["flipped"].world_from_object
+    rng = np.random.default_rng(0)
+    ref_pts = transform_points(a, corners) + rng.normal(0, 0.002, (4, 3))  # clicks: ~2 mm off
+    vid_pts = transform_points(b, corners)
+    pairs = list(zip(ref_pts, vid_pts, strict=True))
+    res = register_pair(sides["upright"], sides["flipped"], P, pairs)
+    assert res.method == "manual" and len(res.hypotheses) == 1 and res.points_rms_m < 0.006
+    rot, tr = errors(res.best.ref_from_video, auto.best.ref_from_video)
+    assert rot <= 0.5 and tr <= 1.0, (rot, tr)
+    assert max(errors(res.best.ref_from_video, truth)) <= 2.0
+
+
+def test_point_pairs_on_a_line_are_refused():
+    line = np.array([[0, 0, 0], [0.01, 0, 0], [0.02, 0, 0]], float)
+    with pytest.raises(ParamsError, match="line"):
+        from_point_pairs(line, line)
+    with pytest.raises(Exception, match="3 point pairs"):
+        RegisterParams(points={"b": [{"ref": [0, 0, 0], "video": [0, 0, 0]}] * 2})
+
+
+def test_table_contact_restores_the_height(sides, truth):
+    pts = lambda v: transform_points(np.eye(4), sides[v].mesh.vertices)  # noqa: E731
+    vid, ref = pts("flipped"), pts("upright")
+    vid, ref = vid[vid[:, 2] > P.table_cut_m], ref[ref[:, 2] > P.table_cut_m]
+    slid = truth.copy()
+    slid[:3, 3] += [0, 0, 0.004]  # 4 mm up: what ICP cannot see on the walls
+    fixed = table_contact(slid, vid, ref)
+    assert errors(fixed, truth)[1] < 0.3  # mm (the dense mesh's 3 mm triangles bound it)
+
+
+def test_scale_ratio_measures_a_wrong_board(gt, sides, truth):
+    side = sides["flipped"]
+    small = PartialMesh(side.mesh.vertices * 0.99, side.mesh.faces, side.mesh.colors)
+    views = type(side.views)(side.views.intrinsics,
+                             side.views.cam_from_world @ np.diag([1 / 0.99] * 3 + [1]),
+                             side.views.masks)  # fmt: skip
+    res = register_pair(sides["upright"], VideoSide("flipped", small, views), P)
+    assert abs(res.scale_ratio - 1 / 0.99) < 0.003, res.scale_ratio
+
+
+def test_silhouette_of_a_sphere_is_its_disc():
+    k = Intrinsics(200, 160, 150.0, 150.0, 99.5, 79.5)
+    s = o3d.geometry.TriangleMesh.create_sphere(0.1, 80)
+    sil = Silhouettes(PartialMesh(np.asarray(s.vertices), np.asarray(s.triangles)))
+    img = sil.render(k, make_transform(np.eye(3), [0, 0, 1.0]))
+    # apparent radius of a sphere r at distance d: f * r / sqrt(d^2 - r^2)
+    expected = np.pi * (150 * 0.1 / np.sqrt(1 - 0.01)) ** 2
+    assert abs(img.sum() / expected - 1) < 0.02
+    assert img[80, 100] and not img[0, 0]
+
+
+# --- scale -----------------------------------------------------------------------------
+MARK = {"scaled": True, "scale": 0.5, "scale_rel_sigma": 3e-4}
+
+
+def test_fuse_scales():
+    f = fuse_scales({"a": MARK, "b": MARK | {"scale_rel_sigma": 4e-4}}, ["b", "a"], None)
+    assert f.reference == "b" and list(f.videos) == ["b", "a"]
+    assert f.fused_rel_sigma == pytest.approx(1 / np.sqrt(1 / 9e-8 + 1 / 16e-8))
+    assert f.max_rel_sigma == pytest.approx(4e-4)
+    assert fuse_scales({"a": MARK, "b": MARK}, ["b", "a"], "a").reference == "a"
+    with pytest.raises(ParamsError, match="'c'"):
+        fuse_scales({"a": MARK}, ["a"], "c")
+
+
+def test_scale_stage_errors_on_an_unscaled_video(tmp_path):
+    markers = tmp_path / "markers"
+    write_json(markers / "up.json", MARK)
+    write_json(markers / "down.json", {"scaled": False, "reason": "board not found"})
+    out = tmp_path / "fused" / "scale.json"
+    params = {"videos": {"up": None, "down": None}, "scale": ScaleParams()}
+    with pytest.raises(InputError, match="down.*board not found"):
+        scale_stage.main(params, {"markers": markers}, {"scale": out})
+    assert not out.exists()
+    write_json(markers / "down.json", MARK)
+    scale_stage.main(params, {"markers": markers}, {"scale": out})
+    assert read_json(out)["reference"] == "up"
+
+
+# --- the register stage end to end on stage-layout inputs ------------------------------
+@pytest.fixture(scope="module")
+def stage_inputs(gt, sides, tmp_path_factory):
+    root = tmp_path_factory.mktemp("register")
+    ins = {k: root / k for k in ("partial", "masks", "frames", "sfm", "markers")}
+    for v in gt.videos:
+        ws = build_workspace(gt, v, root / "ws" / v, max_side_px=320, every=4)
+        for k in ("frames", "sfm", "masks"):
+            ins[k].mkdir(exist_ok=True)
+            (ins[k] / v).symlink_to(ws.inputs[k])
+        write_json(ins["markers"] / f"{v}.json", read_json(ws.inputs["marker"]) | MARK
+                   | {"world_from_sfm": np.eye(4)})  # fmt: skip
+        m = sides[v].mesh
+        write_ply(ins["partial"] / f"{v}.ply", m.vertices, m.faces, m.colors)
+    ins["scale"] = root / "fused" / "scale.json"
+    scale_stage.main({"videos": {"upright": None, "flipped": None}, "scale": ScaleParams()},
+                     {"markers": ins["markers"]}, {"scale": ins["scale"]})  # fmt: skip
+    return ins
+
+
+def test_register_stage(stage_inputs, truth, tmp_path):
+    outs = {"register": tmp_path / "register/transforms.json",
+            "metrics": tmp_path / "metrics/register.json"}  # fmt: skip
+    register_stage.main({"register": P}, stage_inputs, outs)
+    data = read_json(outs["register"])
+    assert data["reference"] == "upright"
+    assert data["videos"]["upright"]["method"] == "reference"
+    e = data["videos"]["flipped"]
+    assert max(errors(np.array(e["ref_from_video"]), truth)) <= 2.0
+    assert e["iou_mean"] > 0.9 and e["scale_ratio_sigma"] == pytest.approx(np.sqrt(2) * 3e-4)
+    assert read_json(outs["metrics"])["videos"]["flipped"]["iou_mean"] == e["iou_mean"]
+
+
+def test_register_stage_writes_nothing_on_failure(gt, stage_inputs, tmp_path):
+    ins = dict(stage_inputs)
+    ins["partial"] = tmp_path / "partial"
+    (ins["partial"]).mkdir()
+    (ins["partial"] / "upright.ply").symlink_to(stage_inputs["partial"] / "upright.ply")
+    other = dense_colored(make_box((0.09, 0.045, 0.075)).transformed(
+        gt.videos["flipped"].world_from_object), EDGE_M)  # fmt: skip
+    write_ply(ins["partial"] / "flipped.ply", other.vertices, other.faces, other.colors)
+    outs = {"register": tmp_path / "out/transforms.json", "metrics": tmp_path / "out/m.json"}
+    with pytest.raises(ReconstructionError, match="flipped"):
+        register_stage.main({"register": P}, ins, outs)
+    assert not outs["register"].exists() and not outs["metrics"].exists()

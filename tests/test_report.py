@@ -1,0 +1,105 @@
+"""Stage `report`: the self-contained page, checked in headless Chromium (skips with the
+reason when chromium / chromedriver / selenium is absent: tests/_browser.py).
+
+Inputs are small stand-ins in the stages' formats: the GT box's GLB (trimesh), a
+contact sheet, and the JSON files of the scale, register, mesh and evaluate stages.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from pipeline.errors import InputError
+from pipeline.io.atomic import write_json
+from pipeline.synth.scene import make_box
+from stages import report as report_stage
+from tests._browser import load_page
+from tests._shared import REPO
+
+VIEWER = REPO / "pipeline/assets/model-viewer/model-viewer-umd.min.js"
+BACKGROUND = np.array([0xEE, 0xF0, 0xF3])  # model-viewer's CSS background in the page
+
+
+def box_glb() -> bytes:
+    box = make_box()
+    corners = box.vertices[box.triangles].reshape(-1, 3)  # one vertex per triangle corner
+    tex = Image.fromarray(np.clip(box.texture * 255 + 0.5, 0, 255).astype(np.uint8))
+    material = trimesh.visual.material.PBRMaterial(baseColorTexture=tex, metallicFactor=0.0,
+                                                   roughnessFactor=1.0)  # fmt: skip
+    visual = trimesh.visual.TextureVisuals(uv=box.triangle_uvs.reshape(-1, 2), material=material)
+    mesh = trimesh.Trimesh(corners, np.arange(len(corners)).reshape(-1, 3), visual=visual,
+                           process=False)  # fmt: skip
+    return mesh.export(file_type="glb")
+
+
+@pytest.fixture(scope="module")
+def report_inputs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report")
+    ins = {"textured": root / "textured", "masks": root / "masks", "viewer": VIEWER}
+    ins["textured"].mkdir()
+    (ins["textured"] / "mesh.glb").write_bytes(box_glb())
+    for v in ("upright", "flipped"):
+        (ins["masks"] / v).mkdir(parents=True)
+        sheet = np.full((60, 200, 3), 80 if v == "upright" else 160, np.uint8)
+        cv2.imwrite(str(ins["masks"] / v / "contact_sheet.jpg"), sheet)
+    docs = {
+        "scale": {"reference": "upright", "fused_rel_sigma": 4e-4, "videos": {
+            v: {"scale": 0.1, "scale_rel_sigma": 5e-4, "scaled": True}
+            for v in ("upright", "flipped")}},
+        "register": {"reference": "upright", "videos": {
+            "upright": {"ref_from_video": np.eye(4), "method": "reference"},
+            "flipped": {"ref_from_video": np.eye(4), "method": "auto", "iou_mean": 0.97,
+                        "warnings": ["colour correlation low"]}}},
+        "dimensions": {"units": "mm", "upright": {"extents_mm": [70.0, 50.0, 110.0],
+                                                  "sigma_mm": [0.3, 0.3, 0.3],
+                                                  "axes": ["length", "width", "height"]}},
+        "mesh_metrics": {"coverage": {"min_views": 2, "unobserved_area_frac": 0.001,
+                                      "unobserved_by_direction": {"bottom (-z)": 0.001}}},
+        "eval": {"protocol": {"frames": 20, "seed": 0, "candidates": 79},
+                 "textured": {"masked": {"mae": 0.06, "rmse": 0.1, "psnr": 19.6,
+                                         "psnr_min_of_views": 17.2}, "mask_iou_mean": 0.97}},
+    }  # fmt: skip
+    for name, doc in docs.items():
+        ins[name] = root / f"{name}.json"
+        write_json(ins[name], doc)
+    return root, ins
+
+
+def test_report_is_self_contained_and_names_every_section(report_inputs):
+    root, ins = report_inputs
+    out = root / "report.html"
+    report_stage.main({}, ins, {"report": out})
+    page = out.read_text()
+    for text in ("Rerender metrics", "Dimensions", "Scale per video", "Registration",
+                 "Coverage", "Mask contact sheets", "colour correlation low", "19.6"):
+        assert text in page
+    assert page.count("data:image/jpeg;base64,") == 2
+    # offline: nothing is fetched from elsewhere (no src/href to a URL)
+    assert "src=\"http" not in page and "href=\"http" not in page and "sourceMappingURL" not in page
+
+
+def test_report_needs_every_contact_sheet(report_inputs, tmp_path):
+    _, ins = report_inputs
+    bad = {**ins, "masks": tmp_path}
+    with pytest.raises(InputError, match="contact sheet"):
+        report_stage.main({}, bad, {"report": tmp_path / "r.html"})
+    assert not (tmp_path / "r.html").exists()
+
+
+def test_report_loads_in_headless_chromium_and_shows_the_mesh(report_inputs):
+    root, ins = report_inputs
+    out = root / "browser.html"
+    report_stage.main({}, ins, {"report": out})
+    r = load_page(out, "#viewer")
+    assert r["state"] == "loaded", r["errors"]
+    assert r["errors"] == []
+    x, y, w, h, dpr = r["rect"]
+    shot = r["screenshot"][int(y * dpr):int((y + h) * dpr), int(x * dpr):int((x + w) * dpr)]
+    assert shot.shape[0] > 100 and shot.shape[1] > 100
+    off = np.abs(shot.astype(int) - BACKGROUND).max(-1) > 40  # [h, w] drawn, not background
+    assert 0.03 < off.mean() < 0.9  # the box covers part of the viewer
+    assert len(np.unique(shot[off].reshape(-1, 3) // 16, axis=0)) > 20  # textured, not flat
