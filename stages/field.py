@@ -134,9 +134,6 @@ def main(
     """``after_checkpoint`` runs after each checkpoint is on disk (tests simulate kills)."""
     field, bounds_params = params["field"], params["bounds"]
     t0 = time.perf_counter()
-    # Denormal floats (the tiny initial hash-table values and their gradients) made the
-    # first CPU steps ~7x slower; flushing them to zero costs nothing in accuracy.
-    torch.set_flush_denormal(True)
     views, cams, scaled = load_views(Path(inputs["frames"]), Path(inputs["sfm"]),
                                      Path(inputs["marker"]), Path(inputs["masks"]))  # fmt: skip
     for v in views:

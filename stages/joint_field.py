@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from pipeline.field.bounds import object_bounds
 from pipeline.field.config import config_dict, resolve_preset
@@ -73,7 +72,6 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     field: JointFieldParams = params["joint_field"]
     bounds_params: BoundsParams = params["bounds"]
     t0 = time.perf_counter()
-    torch.set_flush_denormal(True)
     reg = read_registration(Path(inputs["register"]))
     roots = {k: Path(inputs[k]) for k in ("frames", "sfm", "markers", "masks")}
     views, counts = load_registered_views(roots, reg)

@@ -73,7 +73,6 @@ def resolve_method(method: str, inputs: dict[str, Path]) -> str:
 
 def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=None) -> None:
     cfg: TextureParams = params["texture"]
-    torch.set_flush_denormal(True)
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     verts, faces, vcolors = read_ply(inputs["mesh"])

@@ -165,7 +165,6 @@ def trained_demo(tmp_path_factory):
     path = REPO / "data" / "capture" / "ground_truth.json"
     if not path.exists():
         pytest.skip("demo capture data/capture absent")
-    torch.set_flush_denormal(True)  # as the stage does
     gt = read_ground_truth(path)
     ws = build_workspace(gt, "upright", tmp_path_factory.mktemp("colour"), max_side_px=320)
     views, cams, _ = load_views(*(ws.inputs[k] for k in ("frames", "sfm", "marker", "masks")))

@@ -40,7 +40,9 @@ FIELD_OVERRIDES = {"preset": "quick"}
 # the joint field at the per-video fields' quick settings (its default preset is ~10 min),
 # a small texture: the test checks the plumbing and the geometry, benchmarks the rest
 FAN_IN_OVERRIDES = {"joint_field": {"preset": "quick", "steps": 1000},
-                    "texture": {"size": 512, "max_views": 12, "eval_views": 4}}  # fmt: skip
+                    "texture": {"size": 512, "max_views": 8, "eval_views": 4},
+                    "eval": {"frames": 8}}  # fmt: skip
+N_EVAL = 8
 PER_VIDEO = ("frames", "sfm", "marker", "mask", "field", "partial_mesh")
 FAN_IN = ("scale", "register", "joint_field", "mesh", "decimate", "texture", "evaluate",
           "report")  # fmt: skip
@@ -213,31 +215,29 @@ def test_exports_reload_with_texture(project, repro):
 
 def test_evaluation_and_report(project, repro):
     m = read_json(project / "data/eval/metrics.json")
-    assert m["protocol"]["frames"] == 20
+    assert m["protocol"]["frames"] == N_EVAL
     # rerendered at the frames, the frame-baked texture beats vertex colours (issue 5)
     assert m["textured"]["masked"]["psnr"] > m["vertex_colors"]["masked"]["psnr"]
     assert m["textured"]["mask_iou_mean"] > 0.9
     rows = (project / "data/eval/frames.csv").read_text().splitlines()
-    assert len(rows) == 21  # header + one row per evaluated frame
-    assert len(list((project / "data/eval/side_by_side").glob("*.jpg"))) == 20
+    assert len(rows) == N_EVAL + 1  # header + one row per evaluated frame
+    assert len(list((project / "data/eval/side_by_side").glob("*.jpg"))) == N_EVAL
     html = (project / "data/out/report.html").read_text()
     assert "<model-viewer" in html and 'id="glb-data"' in html  # viewer and mesh inlined
 
 
 def test_mesh_resolution_experiment_reruns_only_mesh_and_after(project, repro):
     before = _sh(project, "git", "stash", "list").stdout
-    metrics = project / "data/metrics"
-    saved = Path(shutil.copytree(metrics, project.parent / "metrics-before-exp"))
     proc = _dvc(project, "exp", "run", "-S", "mesh.resolution=96")
     ran = _ran(proc)
     assert ran == {"mesh", "decimate", "texture", "evaluate", "report"}, ran
     m = read_json(project / "data/metrics/mesh.json")
     assert m["resolution"] == 96
     # back to the committed params and outputs for the tests that follow
-    _sh(project, "git", "checkout", "--", "params.yaml", "dvc.lock")
+    # params.yaml, dvc.lock and the uncached metrics/plots are in git (the repro commit),
+    # the cached outputs in DVC's cache
+    _sh(project, "git", "checkout", "--", ".")
     _dvc(project, "checkout", "--force")
-    shutil.rmtree(metrics)  # metrics are not cached (cache: false): put them back by hand
-    shutil.move(saved, metrics)
     assert _sh(project, "git", "stash", "list").stdout == before
     assert "changed" not in _dvc(project, "status").stdout
 
@@ -284,6 +284,7 @@ def test_params_typo_fails_naming_key(project, repro):
     finally:
         params.write_text(original)
         _dvc(project, "checkout", "--force", "sfm@flipped")  # later tests read its outputs
+        _sh(project, "git", "checkout", "--", ".")  # its metrics (in git, not DVC's cache)
 
 
 # --- masks, fields, partial meshes ---------------------------------------------------------

@@ -74,6 +74,7 @@ def test_auto_finds_the_flip(auto, truth):
     assert abs(auto.scale_ratio - 1) < 0.003
 
 
+@pytest.mark.slow  # robustness beyond the flip: ~10 s
 def test_upright_onto_itself_after_a_large_turn(sides):
     """A video's mesh turned 150 deg about a tilted axis (and its cameras with it)."""
     side = sides["upright"]

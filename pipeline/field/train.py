@@ -8,6 +8,7 @@ grid, the sampling RNG, the adaptive ray count and the step.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import sys
@@ -286,10 +287,26 @@ def train_field(
     cfg.device. ``on_checkpoint`` gets the full state every ``checkpoint_every`` steps;
     pass one back as ``resume`` to continue (same views and settings).
     """
-    # Denormal floats (the tiny initial hash-table values, their gradients and Adam
-    # moments) slow CPU arithmetic several-fold; flushing them changes nothing useful.
-    # Process-wide (torch has no getter to restore it).
+    with flushed_denormals():
+        return _train(views, unit_from_world, cfg, occupancy_init, device, resume,
+                      init_model_state, checkpoint_every, on_checkpoint, progress)  # fmt: skip
+
+
+@contextlib.contextmanager
+def flushed_denormals():
+    """Denormal floats (the tiny initial hash-table values, their gradients and Adam
+    moments) slow CPU arithmetic several-fold; flushing them to zero changes nothing
+    useful. Only while training: the mode is per thread and process-wide code such as
+    open3d's RANSAC crashed with it left on (torch has no getter: off is the default)."""
     torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
+def _train(views, unit_from_world, cfg, occupancy_init, device, resume, init_model_state,
+           checkpoint_every, on_checkpoint, progress) -> TrainResult:  # fmt: skip
     fc = cfg if isinstance(cfg, FieldConfig) else resolve_preset(cfg)
     seed = 0 if isinstance(cfg, FieldConfig) else cfg.seed
     dev = pick_device(device if device != "auto" else getattr(cfg, "device", "auto"))
