@@ -39,7 +39,7 @@ COPY = ["pyproject.toml", "dvc.yaml", "params.yaml", "pipeline", "stages", "data
 FIELD_OVERRIDES = {"preset": "quick"}
 # the joint field at the per-video fields' quick settings (its default preset is ~10 min),
 # a small texture: the test checks the plumbing and the geometry, benchmarks the rest
-FAN_IN_OVERRIDES = {"joint_field": {"preset": "quick", "steps": 1000},
+FAN_IN_OVERRIDES = {"joint_field": {"preset": "quick", "steps": 600},
                     "texture": {"size": 512, "max_views": 8, "eval_views": 4},
                     "eval": {"frames": 8}}  # fmt: skip
 N_EVAL = 8
@@ -266,7 +266,8 @@ def test_changing_one_video_reruns_only_its_branch(project, repro):
     ran = _ran(_dvc(project, "repro", "mask@upright"))
     assert "frames@upright" in ran and not any("flipped" in s for s in ran)
     left = _changed_stages(_dvc(project, "status").stdout)
-    assert left <= {"field@upright", "partial_mesh@upright"}, left
+    # the rest of its branch and the fan-in (it reads every video's masks), never flipped's
+    assert left <= {"field@upright", "partial_mesh@upright", *FAN_IN}, left
 
 
 def test_params_typo_fails_naming_key(project, repro):

@@ -30,10 +30,13 @@ from pipeline.register.validate import (
     Silhouettes,
     ViewSet,
     color_agreement,
+    mean_iou,
     photo_consistency,
     refine_translation,
     silhouette_ious,
 )
+
+REFINE_MARGIN = 0.15  # silhouette refinement moves IoU by a few hundredths, not by this
 
 
 @dataclass
@@ -146,7 +149,9 @@ def register_pair(
         ref_n = ref_n / np.maximum(np.linalg.norm(ref_n, axis=1, keepdims=True), 1e-12)
     hyps = []
     for label, t, fitness, rmse in refined:
-        if p.silhouette_refine:
+        # refine only fits that could pass: a wrong object's dozen fits need not cost seconds
+        if p.silhouette_refine and mean_iou(sil_ref, sil_vid, ref.views, video.views,
+                                            t) >= p.min_iou - REFINE_MARGIN:  # fmt: skip
             t, _ = refine_translation(sil_ref, sil_vid, ref.views, video.views, t)
         a = silhouette_ious(sil_ref, video.views, np.linalg.inv(t))  # [Nv]
         b = silhouette_ious(sil_vid, ref.views, t)  # [Nr]
