@@ -74,3 +74,24 @@ def build_workspace(
                                          "frames": entries})  # fmt: skip
     return Workspace(root, video, inputs, cams,
                      {f["name"]: int(f["source_index"]) for f in kept})  # fmt: skip
+
+
+def fan_in_roots(workspaces: dict[str, Workspace], root: Path,
+                 ref_from_video: dict[str, np.ndarray]) -> dict[str, Path]:  # fmt: skip
+    """The fan-in stages' input folders (``frames``, ``sfm``, ``masks``, ``markers`` holding
+    one entry per video, symlinks to the workspaces) and ``register``: a transforms.json
+    with the given ``ref_from_video`` (the first video is the reference)."""
+    root = Path(root)
+    ins = {k: root / k for k in ("frames", "sfm", "masks", "markers")}
+    for d in ins.values():
+        d.mkdir(parents=True, exist_ok=True)
+    for video, ws in workspaces.items():
+        for k in ("frames", "sfm", "masks"):
+            (ins[k] / video).symlink_to(ws.inputs[k])
+        (ins["markers"] / f"{video}.json").symlink_to(ws.inputs["marker"])
+    ref = next(iter(ref_from_video))
+    ins["register"] = root / "transforms.json"
+    write_json(ins["register"], {"reference": ref, "videos": {
+        v: {"ref_from_video": t, "method": "reference" if v == ref else "ground_truth"}
+        for v, t in ref_from_video.items()}})  # fmt: skip
+    return ins

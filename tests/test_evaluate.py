@@ -26,7 +26,7 @@ from pipeline.evaluate import (
     surface_metrics,
 )
 from pipeline.geometry import look_at_cam_from_world, make_transform, transform_points
-from pipeline.io.atomic import read_json, write_json
+from pipeline.io.atomic import read_json
 from pipeline.io.capture import read_ground_truth
 from pipeline.io.field import write_ply
 from pipeline.io.mesh import write_obj
@@ -35,7 +35,7 @@ from pipeline.render.evaluate import EvalView
 from pipeline.render.mesh_render import MeshRenderer
 from pipeline.synth.scene import make_box
 from stages import evaluate as evaluate_stage
-from tests._gt_workspace import build_workspace
+from tests._gt_workspace import build_workspace, fan_in_roots
 from tests._shared import REPO
 
 INTR = Intrinsics(240, 180, 200.0, 200.0, 119.5, 89.5, k1=-0.05)
@@ -118,15 +118,7 @@ def fan_in(tmp_path_factory):
     root = tmp_path_factory.mktemp("evaluate_stage")
     gt = read_ground_truth(REPO / "data/capture/ground_truth.json")
     ws = build_workspace(gt, VIDEO, root / "ws", max_side_px=240, every=4)
-    ins = {k: root / k for k in ("frames", "sfm", "masks", "markers")}
-    for k in ("frames", "sfm", "masks"):
-        ins[k].mkdir()
-        (ins[k] / VIDEO).symlink_to(ws.inputs[k])
-    ins["markers"].mkdir()
-    (ins["markers"] / f"{VIDEO}.json").symlink_to(ws.inputs["marker"])
-    ins["register"] = root / "transforms.json"
-    write_json(ins["register"], {"reference": VIDEO, "videos": {VIDEO: {
-        "ref_from_video": np.eye(4), "method": "reference"}}})  # fmt: skip
+    ins = fan_in_roots({VIDEO: ws}, root, {VIDEO: np.eye(4)})
     mesh = gt.object_mesh(VIDEO)
     ins["textured"] = root / "textured"
     write_obj(mesh, ins["textured"] / "mesh.obj")

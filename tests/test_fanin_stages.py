@@ -15,7 +15,7 @@ from pipeline.params import BoundsParams, JointFieldParams, MeshParams
 from pipeline.render.compare import distances_to_mesh, surface_samples
 from stages import joint_field as joint_stage
 from stages import mesh as mesh_stage
-from tests._gt_workspace import build_workspace
+from tests._gt_workspace import build_workspace, fan_in_roots
 from tests._shared import REPO
 
 DEMO = REPO / "data" / "capture" / "ground_truth.json"
@@ -29,23 +29,14 @@ def fan(tmp_path_factory):
         pytest.skip("demo capture data/capture absent")
     gt = read_ground_truth(DEMO)
     root = tmp_path_factory.mktemp("fan")
-    roots = {k: root / k for k in ("frames", "sfm", "markers", "masks", "fields")}
-    for d in roots.values():
-        d.mkdir()
-    for v in VIDEOS:
-        ws = build_workspace(gt, v, root / "ws" / v, max_side_px=320, every=2)
-        (roots["frames"] / v).symlink_to(ws.inputs["frames"])
-        (roots["sfm"] / v).symlink_to(ws.inputs["sfm"])
-        (roots["masks"] / v).symlink_to(ws.inputs["masks"])
-        (roots["markers"] / f"{v}.json").symlink_to(ws.inputs["marker"])
+    workspaces = {v: build_workspace(gt, v, root / "ws" / v, max_side_px=320, every=2)
+                  for v in VIDEOS}  # fmt: skip
     wfo = {v: gt.videos[v].world_from_object for v in VIDEOS}
-    reg = {"reference": "upright", "videos": {
-        v: {"ref_from_video": wfo["upright"] @ np.linalg.inv(wfo[v]), "method": "ground_truth"}
-        for v in VIDEOS}}  # fmt: skip
-    write_json(root / "transforms.json", reg)
+    inputs = fan_in_roots(workspaces, root, {v: wfo["upright"] @ np.linalg.inv(wfo[v])
+                                             for v in VIDEOS})  # fmt: skip
+    (root / "fields").mkdir()  # no per-video fields: the joint field starts from the hull
     write_json(root / "scale.json", {"reference": "upright", "fused_rel_sigma": 0.002})
-    inputs = {**roots, "register": root / "transforms.json", "scale": root / "scale.json",
-              "work": root / "work"}  # fmt: skip
+    inputs |= {"fields": root / "fields", "scale": root / "scale.json", "work": root / "work"}
     out = {"field": root / "joint", "log": root / "joint.csv", "metrics": root / "joint.json"}
     joint_stage.main({"joint_field": JOINT, "bounds": BoundsParams()}, inputs, out)
     mesh_out = {"mesh": root / "out/mesh.ply", "coverage": root / "out/coverage.npy",

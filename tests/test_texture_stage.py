@@ -16,12 +16,12 @@ import trimesh
 
 from pipeline.field.config import resolve_preset
 from pipeline.field.model import NeuSField
-from pipeline.io.atomic import read_json, write_json
+from pipeline.io.atomic import read_json
 from pipeline.io.capture import read_ground_truth
 from pipeline.io.field import write_field, write_ply
 from pipeline.params import FieldParams, TextureParams
 from stages import texture as texture_stage
-from tests._gt_workspace import build_workspace
+from tests._gt_workspace import build_workspace, fan_in_roots
 from tests._shared import REPO
 from tests.test_texture_frames import box_reconstruction
 
@@ -33,15 +33,7 @@ def fan_in(tmp_path_factory):
     root = tmp_path_factory.mktemp("texture_stage")
     gt = read_ground_truth(REPO / "data/capture/ground_truth.json")
     ws = build_workspace(gt, VIDEO, root / "ws", max_side_px=320, every=3)
-    ins = {k: root / k for k in ("frames", "sfm", "masks", "markers")}
-    for k in ("frames", "sfm", "masks"):
-        ins[k].mkdir()
-        (ins[k] / VIDEO).symlink_to(ws.inputs[k])
-    ins["markers"].mkdir()
-    (ins["markers"] / f"{VIDEO}.json").symlink_to(ws.inputs["marker"])
-    ins["register"] = root / "transforms.json"
-    write_json(ins["register"], {"reference": VIDEO, "videos": {VIDEO: {
-        "ref_from_video": np.eye(4), "method": "reference"}}})  # fmt: skip
+    ins = fan_in_roots({VIDEO: ws}, root, {VIDEO: np.eye(4)})
     dec = box_reconstruction(gt.object_mesh(VIDEO), 800)
     ins["mesh"] = root / "mesh.ply"
     write_ply(ins["mesh"], dec.vertices_m, dec.faces, dec.colors)
