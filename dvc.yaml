@@ -223,6 +223,8 @@ stages:
       - pipeline/register
       - pipeline/scale.py
       - pipeline/hull.py
+      - pipeline/field/views.py
+      - pipeline/io/views.py
       - pipeline/geometry.py
       - pipeline/cameras.py
       - pipeline/synth

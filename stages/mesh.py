@@ -30,7 +30,7 @@ from pipeline.field.model import NeuSField
 from pipeline.io.atomic import atomic_file, read_json, write_json
 from pipeline.io.fanin import read_registration
 from pipeline.io.field import read_field, write_ply
-from pipeline.io.stage_inputs import read_cameras, read_stage_json
+from pipeline.io.views import read_board_cameras
 from pipeline.params import MeshParams, load_params
 from pipeline.render.compare import view_counts
 from stages._common import run_stage, split_paths, stage_parser
@@ -45,9 +45,7 @@ def reference_cameras(sfm_root: Path, markers_root: Path, ref_from_video: dict) 
     """(intrinsics list, cam_from_ref [C, 4, 4]) of every registered frame of every video."""
     intrinsics, cfw = [], []
     for video, rfv in ref_from_video.items():
-        cams = read_cameras(sfm_root / video)
-        marker = read_stage_json(markers_root / f"{video}.json", "marker")
-        cams = cams.transformed(np.asarray(marker["world_from_sfm"], float), units="m")
+        cams, _ = read_board_cameras(sfm_root / video, markers_root / f"{video}.json")
         video_from_ref = np.linalg.inv(rfv)
         for i in range(len(cams)):
             intrinsics.append(cams.intrinsics_of(i))

@@ -23,7 +23,8 @@ from pipeline.errors import InputError, ReconstructionError
 from pipeline.io.atomic import write_json
 from pipeline.io.field import read_ply
 from pipeline.io.masks import read_masks
-from pipeline.io.stage_inputs import read_cameras, read_frames, read_stage_json
+from pipeline.io.stage_inputs import read_frames, read_stage_json
+from pipeline.io.views import read_board_cameras
 from pipeline.params import RegisterParams, load_params
 from pipeline.register import PairResult, PartialMesh, VideoSide, ViewSet, register_pair
 from pipeline.scale import combined_rel_sigma, video_scale
@@ -37,12 +38,11 @@ OUTPUTS = ["register", "metrics"]
 def load_side(inputs: dict[str, Path], video: str, p: RegisterParams) -> VideoSide:
     """A video's partial mesh and a few validation views (metric board frame)."""
     verts, faces, colors = read_ply(Path(inputs["partial"]) / f"{video}.ply")
-    marker = read_stage_json(Path(inputs["markers"]) / f"{video}.json", "marker")
-    if not marker.get("scaled", False):
+    cams, scaled = read_board_cameras(Path(inputs["sfm"]) / video,
+                                      Path(inputs["markers"]) / f"{video}.json")  # fmt: skip
+    if not scaled:
         raise InputError(f"video {video!r} has no metric scale (marker stage): rerun the scale "
                          "stage, which names the problem", video=video)  # fmt: skip
-    cams = read_cameras(Path(inputs["sfm"]) / video)
-    cams = cams.transformed(np.asarray(marker["world_from_sfm"], float), units="m")
     _, kept = read_frames(Path(inputs["frames"]) / video)
     _, masks = read_masks(Path(inputs["masks"]) / video)
     names = [f["name"] for f in kept if f["name"] in cams.names and f["name"] in masks]

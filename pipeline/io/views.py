@@ -16,17 +16,23 @@ from pipeline.io.stage_inputs import read_cameras, read_frames, read_stage_json
 MIN_VIEWS = 5
 
 
+def read_board_cameras(sfm_dir: Path, marker_path: Path) -> tuple[CameraSet, bool]:
+    """A video's SfM cameras in its board frame (metres when the marker stage scaled it:
+    the second value), by the marker's ``world_from_sfm``."""
+    cams = read_cameras(sfm_dir)
+    marker = read_stage_json(marker_path, "marker")
+    scaled = bool(marker.get("scaled", False))
+    world_from_sfm = np.asarray(marker.get("world_from_sfm", np.eye(4)), float)
+    return cams.transformed(world_from_sfm, units="m" if scaled else cams.units), scaled
+
+
 def load_views(
     frames_dir: Path, sfm_dir: Path, marker_path: Path, masks_dir: Path
 ) -> tuple[list[TrainView], CameraSet, bool]:
     """The training views (video order), their cameras in the output world, scaled?"""
     _, kept = read_frames(frames_dir)
-    cams = read_cameras(sfm_dir)
-    marker = read_stage_json(marker_path, "marker")
+    cams, scaled = read_board_cameras(sfm_dir, marker_path)
     _, masks = read_masks(masks_dir)
-    scaled = bool(marker.get("scaled", False))
-    world_from_sfm = np.asarray(marker.get("world_from_sfm", np.eye(4)), float)
-    cams = cams.transformed(world_from_sfm, units="m" if scaled else cams.units)
     names = [f["name"] for f in kept if f["name"] in cams.names and f["name"] in masks]
     if len(names) < MIN_VIEWS:
         raise InputError(
