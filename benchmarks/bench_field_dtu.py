@@ -37,6 +37,7 @@ from pipeline.field.views import TrainView  # noqa: E402
 from pipeline.geometry import decompose_similarity, transform_points  # noqa: E402
 from pipeline.io.atomic import write_json  # noqa: E402
 from pipeline.io.dtu import read_idr_scan  # noqa: E402
+from pipeline.io.field import save_checkpoint  # noqa: E402
 from pipeline.params import BoundsParams, FieldParams  # noqa: E402
 from pipeline.render.evaluate import EvalView, evaluate_views  # noqa: E402
 from pipeline.render.mesh_render import MeshRenderer  # noqa: E402
@@ -71,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--quick", action="store_true", help="smoke run: quick preset, scale 0.25")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "field_dtu.json")
+    p.add_argument("--save-state", type=Path, default=None,
+                   help="also torch.save the trained state and bounds here (for re-scoring)")
     args = p.parse_args(argv)
     if args.quick:
         args.preset, args.scale, args.resolution = "quick", 0.25, 128
@@ -97,6 +100,10 @@ def main(argv: list[str] | None = None) -> int:
     result = train_field(train, bounds.unit_from_world, field, occupancy_init=bounds.occupancy,
                          device=args.device)  # fmt: skip
     train_s = time.perf_counter() - t0
+    if args.save_state:
+        save_checkpoint(args.save_state, {"state": result.state, "bounds": bounds.to_dict(),
+                                          "unit_from_world": bounds.unit_from_world,
+                                          "occupancy": bounds.occupancy})  # fmt: skip
     t0 = time.perf_counter()
     mesh = extract_mesh(result.model, bounds.unit_from_world, args.resolution,
                         occupancy=bounds.occupancy)  # fmt: skip

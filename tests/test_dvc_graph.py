@@ -21,9 +21,12 @@ PLUMBING = {"pipeline/errors.py", "pipeline/io/atomic.py", "pipeline/params.py",
             "stages/_common.py"}  # fmt: skip
 
 
-def _module_file(name: str) -> Path | None:
+PACKAGES = ("pipeline", "stages")  # the project's code of the main dvc.yaml
+
+
+def _module_file(name: str, roots: tuple[str, ...] = PACKAGES) -> Path | None:
     parts = name.split(".")
-    if parts[0] not in ("pipeline", "stages"):
+    if parts[0] not in roots:
         return None
     base = REPO.joinpath(*parts)
     if (base / "__init__.py").exists():
@@ -42,12 +45,13 @@ def _imports(path: Path) -> set[str]:
     return names
 
 
-def project_files(module: str) -> set[Path]:
-    """The project's .py files that ``module`` imports, transitively (itself included)."""
+def project_files(module: str, roots: tuple[str, ...] = PACKAGES) -> set[Path]:
+    """The project's .py files (packages ``roots``) that ``module`` imports, transitively
+    (itself included)."""
     todo, seen = [module], set()
     while todo:
         name = todo.pop()
-        path = _module_file(name)
+        path = _module_file(name, roots)
         if path is None or path in seen:
             continue
         seen.add(path)

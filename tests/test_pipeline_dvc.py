@@ -13,6 +13,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -240,6 +241,50 @@ def test_mesh_resolution_experiment_reruns_only_mesh_and_after(project, repro):
     _dvc(project, "checkout", "--force")
     assert _sh(project, "git", "stash", "list").stdout == before
     assert "changed" not in _dvc(project, "status").stdout
+
+
+SWEEP = (64, 96)
+
+
+def _exp_rows(shown: list) -> dict[int, dict]:
+    """`dvc exp show --json` -> {mesh.resolution: mesh metrics} of the experiments."""
+    rows = {}
+    for base in shown:
+        for exp in base.get("experiments") or []:
+            for rev in exp.get("revs") or []:
+                data = rev.get("data") or {}
+                res = data.get("params", {}).get("params.yaml", {}).get("data", {})
+                mesh = data.get("metrics", {}).get("data/metrics/mesh.json", {}).get("data")
+                if mesh:
+                    rows[int(res["mesh"]["resolution"])] = mesh
+    return rows
+
+
+@pytest.mark.slow
+def test_queued_resolution_sweep(project, repro):
+    """The README's sweep: queued experiments, one worker, then a table of resolution vs
+    mesh size, time and metrics. Each experiment reruns mesh and the stages after it."""
+    head = _sh(project, "git", "rev-parse", "HEAD").stdout
+    _dvc(project, "exp", "run", "--queue", "-S", f"mesh.resolution={','.join(map(str, SWEEP))}")
+    _dvc(project, "queue", "start", "-j", "1")
+    deadline = time.monotonic() + 1800
+    while time.monotonic() < deadline:
+        status = _dvc(project, "queue", "status").stdout
+        if not any(w in status for w in ("Queued", "Running")):
+            break
+        time.sleep(10)
+    assert "Failed" not in status, status
+    rows = _exp_rows(json.loads(_dvc(project, "exp", "show", "--json").stdout))
+    assert set(rows) >= set(SWEEP), (rows.keys(), status)
+    faces = [rows[r]["faces"] for r in SWEEP]
+    assert faces == sorted(faces) and faces[0] < faces[-1]  # finer grid, more faces
+    assert all(rows[r]["resolution"] == r and rows[r]["closed"] for r in SWEEP)
+    table = _dvc(project, "exp", "show", "--md", "--only-changed").stdout
+    assert "mesh.resolution" in table and "psnr" in table.lower()
+    # queued experiments never touch the workspace
+    assert _sh(project, "git", "rev-parse", "HEAD").stdout == head
+    assert "changed" not in _dvc(project, "status").stdout
+    _dvc(project, "exp", "remove", "--all-commits")
 
 
 def test_changing_one_video_reruns_only_its_branch(project, repro):

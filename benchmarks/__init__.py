@@ -1,0 +1,1 @@
+"""Benchmarks: scripts (bench_*.py) and the Table I DVC project (dvc.yaml, stages/)."""

@@ -1,0 +1,145 @@
+"""End-to-end time of `dvc repro` on a capture, per stage, with the final mesh's figures.
+
+    python benchmarks/bench_demo.py --variant default       # the committed params (~16 min)
+    python benchmarks/bench_demo.py --variant quick         # quick joint field (~8 min)
+    python benchmarks/bench_demo.py --variant quick --capture /tmp/soup_capture
+
+A copy of the project (pyproject, dvc.yaml, params.yaml, pipeline/, stages/, the
+capture) in a temporary git repository runs `dvc repro` from nothing: frames, SfM,
+markers, masks, per-video fields, registration, the joint field, mesh, decimation,
+texture, evaluation and report. Stage times come from the moments DVC starts each stage
+(streamed output). ``quick`` = the joint field's quick preset and a 1024 px texture,
+everything else as committed. ``--capture``: another capture folder (``neuralmeshing
+synth`` layout with ``ground_truth.json``), e.g. a HOPE scan; its video ids replace
+params.yaml's. Writes benchmarks/results/demo_<variant>[_<capture>].json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+COPY = ["pyproject.toml", "dvc.yaml", "params.yaml", "pipeline", "stages", ".dvc/config",
+        ".dvcignore", ".gitignore"]  # fmt: skip
+VARIANTS = {
+    "default": {},
+    "quick": {"joint_field": {"preset": "quick"}, "texture": {"size": 1024}},
+}
+
+
+def make_project(root: Path, variant: str, capture: Path) -> None:
+    for rel in COPY:
+        src, dst = REPO / rel, root / rel
+        if not src.exists():
+            continue
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if src.is_dir():
+            shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy2(src, dst)
+    shutil.copytree(capture, root / "data" / "capture")
+    params = yaml.safe_load((root / "params.yaml").read_text())
+    for section, values in VARIANTS[variant].items():
+        params[section].update(values)
+    gt = json.loads((capture / "ground_truth.json").read_text())
+    if set(gt["videos"]) != set(params["videos"]):
+        # a capture with other video ids: theirs, in the ground truth's order
+        params["videos"] = {v: {"file": f"data/capture/{d['file']}"}
+                            for v, d in gt["videos"].items()}  # fmt: skip
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    env = _env()
+    for cmd in (["git", "init", "-q"], ["git", "add", "-A"], ["git", "commit", "-qm", "copy"]):
+        subprocess.run(cmd, cwd=root, env=env, check=True, capture_output=True)
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    for k, v in {"GIT_AUTHOR_NAME": "b", "GIT_AUTHOR_EMAIL": "b@b", "GIT_COMMITTER_NAME": "b",
+                 "GIT_COMMITTER_EMAIL": "b@b", "DVC_NO_ANALYTICS": "1"}.items():  # fmt: skip
+        env.setdefault(k, v)
+    return env
+
+
+def timed_repro(root: Path) -> tuple[dict[str, float], float, int]:
+    """(seconds per stage, total seconds, return code) of `dvc repro` in ``root``."""
+    t0 = time.perf_counter()
+    starts: list[tuple[str, float]] = []
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dvc", "repro"], cwd=root, env=_env(),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if line.startswith("Running stage '"):
+            starts.append((line.split("'")[1], time.perf_counter() - t0))
+            print(f"[{starts[-1][1]:7.1f} s] {starts[-1][0]}", file=sys.stderr, flush=True)
+    rc = proc.wait()
+    total = time.perf_counter() - t0
+    ends = [t for _, t in starts[1:]] + [total]
+    return {name: round(end - t, 1) for (name, t), end in zip(starts, ends, strict=True)}, total, rc
+
+
+def summary(root: Path) -> dict:
+    def read(rel: str) -> dict | None:
+        path = root / rel
+        return json.loads(path.read_text()) if path.exists() else None
+
+    ev = read("data/eval/metrics.json") or {}
+    geo = ev.get("geometry") or {}
+    full = geo.get("vertex_colors") or {}
+    return {
+        "chamfer_mm": full.get("chamfer_mm"),
+        "completeness_within_2mm": full.get("completeness_within"),
+        "extents": geo.get("extents"),
+        "registration": read("data/metrics/register.json"),
+        "psnr_masked": {k: ev[k]["masked"]["psnr"] for k in ("textured", "vertex_colors")
+                        if k in ev},  # fmt: skip
+        "dimensions": read("data/out/dimensions.json"),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--variant", choices=sorted(VARIANTS), default="quick")
+    p.add_argument("--capture", type=Path, default=REPO / "data" / "capture")
+    p.add_argument("--keep", type=Path, default=None, help="run here and keep it (else a temp dir)")
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args(argv)
+    if not (args.capture / "ground_truth.json").exists():
+        print(f"no capture with ground_truth.json at {args.capture}", file=sys.stderr)
+        return 1
+    tag = "" if args.capture.resolve() == (REPO / "data" / "capture").resolve() else (
+        f"_{args.capture.name}")  # fmt: skip
+    out = args.out or REPO / "benchmarks" / "results" / f"demo_{args.variant}{tag}.json"
+    tmp = None if args.keep else tempfile.TemporaryDirectory(prefix="nm_demo_")
+    root = args.keep or Path(tmp.name) / "project"
+    try:
+        make_project(root, args.variant, args.capture)
+        stages, total, rc = timed_repro(root)
+        report = {"variant": args.variant, "overrides": VARIANTS[args.variant],
+                  "capture": str(args.capture), "returncode": rc, "total_s": round(total, 1),
+                  "stage_s": stages, **summary(root),
+                  "machine": {"cpus": os.cpu_count(),
+                              "load_avg_1_5_15": list(os.getloadavg())}}  # fmt: skip
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {out}: dvc repro rc {rc} in {total / 60:.1f} min", file=sys.stderr)
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Stages of the Table I benchmark project (benchmarks/dvc.yaml; run from the repo root)."""
