@@ -71,23 +71,27 @@ def _env() -> dict:
     return env
 
 
-def timed_repro(root: Path) -> tuple[dict[str, float], float, int]:
-    """(seconds per stage, total seconds, return code) of `dvc repro` in ``root``."""
+def timed_repro(root: Path) -> tuple[dict[str, float], float, int, list[str]]:
+    """(seconds per stage, total seconds, return code, the output's last lines) of
+    `dvc repro` in ``root``."""
     t0 = time.perf_counter()
     starts: list[tuple[str, float]] = []
+    tail: list[str] = []
     proc = subprocess.Popen(
         [sys.executable, "-m", "dvc", "repro"], cwd=root, env=_env(),
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     assert proc.stdout is not None
     for line in proc.stdout:
+        tail = (tail + [line.rstrip()])[-40:]
         if line.startswith("Running stage '"):
             starts.append((line.split("'")[1], time.perf_counter() - t0))
             print(f"[{starts[-1][1]:7.1f} s] {starts[-1][0]}", file=sys.stderr, flush=True)
     rc = proc.wait()
     total = time.perf_counter() - t0
     ends = [t for _, t in starts[1:]] + [total]
-    return {name: round(end - t, 1) for (name, t), end in zip(starts, ends, strict=True)}, total, rc
+    times = {name: round(end - t, 1) for (name, t), end in zip(starts, ends, strict=True)}
+    return times, total, rc, tail
 
 
 def summary(root: Path) -> dict:
@@ -126,10 +130,13 @@ def main(argv: list[str] | None = None) -> int:
     root = args.keep or Path(tmp.name) / "project"
     try:
         make_project(root, args.variant, args.capture)
-        stages, total, rc = timed_repro(root)
+        stages, total, rc, tail = timed_repro(root)
+        if rc != 0:
+            print("\n".join(tail), file=sys.stderr)
         report = {"variant": args.variant, "overrides": VARIANTS[args.variant],
                   "capture": str(args.capture), "returncode": rc, "total_s": round(total, 1),
                   "stage_s": stages, **summary(root),
+                  "output_tail": tail if rc != 0 else [],
                   "machine": {"cpus": os.cpu_count(),
                               "load_avg_1_5_15": list(os.getloadavg())}}  # fmt: skip
     finally:

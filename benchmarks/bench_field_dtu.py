@@ -82,7 +82,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"DTU scan 37 not found at {root} (set NM_SHARED_DATA)", file=sys.stderr)
         return 1
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    torch.set_flush_denormal(True)  # see stages/field.py
     field = FieldParams(preset=args.preset, steps=args.steps, device=args.device)
     cfg = resolve_preset(field)
 

@@ -86,7 +86,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=REPO / "benchmarks/results/field_synth.json")
     args = p.parse_args(argv)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    torch.set_flush_denormal(True)  # as the stage does
     with tempfile.TemporaryDirectory(prefix="bench_field_synth_") as tmp:
         tmp = Path(tmp)
         if args.fresh or not args.capture.exists():

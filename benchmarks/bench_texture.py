@@ -57,7 +57,6 @@ def main() -> None:
     ap.add_argument("--field-points", type=int, default=200_000)
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks/results/texture.json")
     args = ap.parse_args()
-    torch.set_flush_denormal(True)
     gt = read_ground_truth(REPO / "data/capture/ground_truth.json")
     truth = gt.object_mesh(args.video)
     intr = gt.intrinsics.scaled(args.scale)
