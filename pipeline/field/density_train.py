@@ -12,7 +12,6 @@ mean over the grid).
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 
@@ -20,7 +19,6 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from pipeline.errors import ReconstructionError
 from pipeline.field.config import FieldConfig, resolve_preset
 from pipeline.field.density import DensityField
 from pipeline.field.render import OccupancyGrid, composite, march
@@ -32,6 +30,7 @@ from pipeline.field.train import (
     losses,
     lr_factor,
     pick_device,
+    rgba_sums,
 )
 from pipeline.field.views import TrainView, ViewSet
 from pipeline.params import FieldParams
@@ -134,25 +133,11 @@ class _DensityTrainer(_Trainer):
             sigma, rgb = self.forward(s.x, s.dirs)
         sigma, rgb = sigma.float(), rgb.float()
         alpha = 1.0 - torch.exp(-sigma * self.dt)  # [n]
-        w = composite(alpha, s.ray, n_rays)
-        vals = torch.cat([rgb, torch.ones_like(alpha[:, None])], -1)  # [n, 4]
-        acc = torch.zeros(n_rays, 4, device=self.dev).index_add(0, s.ray, w[:, None] * vals)
+        acc = rgba_sums(composite(alpha, s.ray, n_rays), rgb, s.ray, n_rays)
         no_grad = torch.zeros(0, 3, device=self.dev)  # no SDF gradient: the eikonal term is 0
         terms = losses(cfg, rays, s.ray_ok, acc, no_grad)
         terms.pop("eikonal")
-        loss = terms["loss"]
-        if not torch.isfinite(loss):
-            raise ReconstructionError(
-                f"density field: the loss became {float(loss.detach())} at step {self.step}; "
-                "training stopped. Check the cameras/masks, or lower field.lr"
-            )
-        self.opt.zero_grad(set_to_none=True)
-        if loss.requires_grad:
-            loss.backward()
-            self.opt.step()
-        self.step += 1
-        row = {k: float(v.detach()) for k, v in terms.items()}
-        row["psnr"] = -10.0 * math.log10(max(row.pop("mse"), 1e-10))
+        row = self.optimize(terms, "density field", kept="")
         occ = float(self.grid.occ.float().mean())
         return {**row, "occupied": occ, "n_rays": n_rays, "n_samples": n}
 

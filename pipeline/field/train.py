@@ -26,7 +26,14 @@ from pipeline.errors import InputError, ReconstructionError
 from pipeline.field.config import FieldConfig, config_dict, resolve_preset
 from pipeline.field.hull_init import fit_to_hull, strict_hull
 from pipeline.field.model import NeuSField
-from pipeline.field.render import OccupancyGrid, composite, march, neus_alpha, pad_to
+from pipeline.field.render import (
+    OccupancyGrid,
+    accumulate,
+    composite,
+    march,
+    neus_alpha,
+    pad_to,
+)
 from pipeline.field.views import TrainView, ViewSet
 from pipeline.params import FieldParams
 
@@ -213,15 +220,19 @@ class _Trainer:
         inv_s = model.inv_s()
         alpha = neus_alpha(sdf, grad, s.dirs, inv_s,
                            2.0 / cfg.march_steps, cos_anneal)  # fmt: skip
-        w = composite(alpha, s.ray, n_rays)
-        vals = torch.cat([rgb, torch.ones_like(alpha[:, None])], -1)  # [n, 4]
-        acc = torch.zeros(n_rays, 4, device=self.dev).index_add(0, s.ray, w[:, None] * vals)
-        terms = losses(cfg, rays, s.ray_ok, acc, grad)
+        acc = rgba_sums(composite(alpha, s.ray, n_rays), rgb, s.ray, n_rays)
+        row = self.optimize(losses(cfg, rays, s.ray_ok, acc, grad))
+        return {**row, "s": float(inv_s.detach()), "n_rays": n_rays, "n_samples": n}
+
+    def optimize(self, terms: dict[str, torch.Tensor], what: str = "field",
+                 kept: str = " (the last checkpoint is kept)") -> dict:  # fmt: skip
+        """One optimiser step on terms["loss"] (a non-finite loss is an error) -> the log
+        row: every term as a float, the colour MSE as PSNR."""
         loss = terms["loss"]
         if not torch.isfinite(loss):
             raise ReconstructionError(
-                f"field: the loss became {float(loss.detach())} at step {self.step}; training "
-                "stopped (the last checkpoint is kept). Check the cameras/masks, or lower field.lr"
+                f"{what}: the loss became {float(loss.detach())} at step {self.step}; training "
+                f"stopped{kept}. Check the cameras/masks, or lower field.lr"
             )
         self.opt.zero_grad(set_to_none=True)
         if loss.requires_grad:
@@ -230,7 +241,12 @@ class _Trainer:
         self.step += 1
         row = {k: float(v.detach()) for k, v in terms.items()}
         row["psnr"] = -10.0 * math.log10(max(row.pop("mse"), 1e-10))
-        return {**row, "s": float(inv_s.detach()), "n_rays": n_rays, "n_samples": n}
+        return row
+
+
+def rgba_sums(w: torch.Tensor, rgb: torch.Tensor, ray: torch.Tensor, n_rays: int) -> torch.Tensor:
+    """Per-ray composited colour and opacity [R, 4] from sample weights w [n], rgb [n, 3]."""
+    return accumulate(w, torch.cat([rgb, torch.ones_like(w[:, None])], -1), ray, n_rays)
 
 
 def losses(cfg: FieldConfig, rays: dict, ray_ok: torch.Tensor, acc: torch.Tensor,
