@@ -95,6 +95,8 @@ stages:
         - data/markers/${key}.json
         - data/masks/${key}
         - stages/field.py
+        - pipeline/carve.py
+        - pipeline/field/poses.py
         - pipeline/field/bounds.py
         - pipeline/field/config.py
         - pipeline/field/encoding.py
@@ -166,6 +168,7 @@ stages:
         - data/sfm/${key}
         - data/markers/${key}.json
         - stages/mask.py
+        - pipeline/carve.py
         - pipeline/mask
         - pipeline/hull.py
         - pipeline/io/masks.py
@@ -251,6 +254,7 @@ stages:
       --out-field data/joint
       --out-log data/plots/joint_field.csv
       --out-metrics data/metrics/joint_field.json
+      --out-register data/refined/transforms.json
     deps:
       - data/frames
       - data/sfm
@@ -259,6 +263,7 @@ stages:
       - data/fields
       - data/register/transforms.json
       - stages/joint_field.py
+      - pipeline/carve.py
       - stages/field.py
       - pipeline/field
       - pipeline/hull.py
@@ -275,6 +280,7 @@ stages:
       - bounds
     outs:
       - data/joint
+      - data/refined/transforms.json
     plots:
       - data/plots/joint_field.csv:
           x: step
@@ -289,7 +295,7 @@ stages:
       --in-field data/joint
       --in-sfm data/sfm
       --in-markers data/markers
-      --in-register data/register/transforms.json
+      --in-register data/refined/transforms.json
       --in-scale data/fused/scale.json
       --out-mesh data/out/mesh.ply
       --out-coverage data/out/coverage.npy
@@ -299,7 +305,7 @@ stages:
       - data/joint
       - data/sfm
       - data/markers
-      - data/register/transforms.json
+      - data/refined/transforms.json
       - data/fused/scale.json
       - stages/mesh.py
       - stages/partial_mesh.py
@@ -356,7 +362,7 @@ stages:
       --in-sfm data/sfm
       --in-markers data/markers
       --in-masks data/masks
-      --in-register data/register/transforms.json
+      --in-register data/refined/transforms.json
       --out-textured data/out/textured
       --out-metrics data/metrics/texture.json
     deps:
@@ -366,7 +372,7 @@ stages:
       - data/sfm
       - data/markers
       - data/masks
-      - data/register/transforms.json
+      - data/refined/transforms.json
       - stages/texture.py
       - pipeline/texture
       - pipeline/mesh
@@ -401,7 +407,7 @@ stages:
       --in-sfm data/sfm
       --in-markers data/markers
       --in-masks data/masks
-      --in-register data/register/transforms.json
+      --in-register data/refined/transforms.json
       --out-metrics data/eval/metrics.json
       --out-csv data/eval/frames.csv
       --out-images data/eval/side_by_side
@@ -412,7 +418,7 @@ stages:
       - data/sfm
       - data/markers
       - data/masks
-      - data/register/transforms.json
+      - data/refined/transforms.json
       - stages/evaluate.py
       - pipeline/evaluate.py
       - pipeline/dimensions.py
@@ -450,7 +456,7 @@ stages:
       --in-eval data/eval/metrics.json
       --in-dimensions data/out/dimensions.json
       --in-scale data/fused/scale.json
-      --in-register data/register/transforms.json
+      --in-register data/refined/transforms.json
       --in-mesh_metrics data/metrics/mesh.json
       --in-masks data/masks
       --in-viewer pipeline/assets/model-viewer/model-viewer-umd.min.js
@@ -460,7 +466,7 @@ stages:
       - data/eval/metrics.json
       - data/out/dimensions.json
       - data/fused/scale.json
-      - data/register/transforms.json
+      - data/refined/transforms.json
       - data/metrics/mesh.json
       - data/masks
       - pipeline/assets/model-viewer

@@ -2,11 +2,13 @@
 # `cd benchmarks && dvc repro` regenerates table.md / table.tex with `variant`.
 variant: quick
 
+# Every variant uses the ground-truth registration (pose_refine_lr 0: nothing for the
+# joint field to correct), so only the mesh extraction differs between the rows.
 variants:
   # minutes per object on a 2-core CPU: the committed table
   quick:
     capture: {width_px: 320, height_px: 240, fps: 4.0, duration_s: 6.0, supersample: 1}
-    field: {preset: quick, steps: 400, device: cpu, warm_start: false}
+    field: {preset: quick, steps: 400, device: cpu, warm_start: false, pose_refine_lr: 0.0}
     mesh: {resolution: 128, device: cpu}
     decimate: {target_faces: 5000}
     texture: {size: 512, method: frames, eval_views: 0, device: cpu}
@@ -16,7 +18,7 @@ variants:
   # and preset gpu for a GPU)
   full:
     capture: {width_px: 640, height_px: 480, fps: 8.0, duration_s: 6.0, supersample: 2}
-    field: {preset: default, device: auto, warm_start: false}
+    field: {preset: default, device: auto, warm_start: false, pose_refine_lr: 0.0}
     mesh: {resolution: 256, device: auto}
     decimate: {target_faces: 20000}
     texture: {size: 2048, method: frames, eval_views: 0, device: auto}

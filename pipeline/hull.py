@@ -66,8 +66,29 @@ def project(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pixel coordinates [N, 2] (OpenCV model, distortion applied) and depth [N].
 
-    Points with depth <= 0 get meaningless pixel coordinates: test the depth.
+    OpenCV's 5-coefficient distortion written out in numpy: ~5x faster than
+    cv2.projectPoints (``project_opencv``) on many points. Points with depth <= 0 get
+    meaningless pixel coordinates (test the depth); pixels are clipped to +-1e7.
     """
+    pts = np.asarray(points_world, np.float64)  # [N, 3]
+    cam = pts @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]  # [N, 3]
+    depth = cam[:, 2]
+    z = np.where(depth > 1e-12, depth, 1e-12)
+    x, y = cam[:, 0] / z, cam[:, 1] / z
+    if intr.has_distortion:
+        r2 = x * x + y * y
+        radial = 1 + r2 * (intr.k1 + r2 * (intr.k2 + r2 * intr.k3))
+        xy2 = 2 * x * y
+        x, y = (x * radial + intr.p1 * xy2 + intr.p2 * (r2 + 2 * x * x),
+                y * radial + intr.p1 * (r2 + 2 * y * y) + intr.p2 * xy2)  # fmt: skip
+    return _finite(np.stack([intr.fx * x + intr.cx, intr.fy * y + intr.cy], 1)), depth
+
+
+def project_opencv(
+    points_world: np.ndarray, intr: Intrinsics, cam_from_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Slow reference of ``project`` by cv2.projectPoints (tests check they agree);
+    pixels of points behind the camera are meaningless here (and may be inf)."""
     pts = np.asarray(points_world, np.float64)  # [N, 3]
     cam = pts @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]  # [N, 3]
     depth = cam[:, 2]
@@ -77,6 +98,12 @@ def project(
         return uv, depth
     uv, _ = cv2.projectPoints(cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.K, intr.dist)
     return uv.reshape(-1, 2), depth
+
+
+def _finite(uv: np.ndarray) -> np.ndarray:
+    """Pixel coordinates bounded far outside any image: points behind or beside the camera
+    give huge or NaN values that would overflow integer pixel indices."""
+    return np.clip(np.nan_to_num(uv, nan=-1e7), -1e7, 1e7)
 
 
 def in_image(uv: np.ndarray, depth: np.ndarray, width: int, height: int) -> np.ndarray:

@@ -215,6 +215,9 @@ class FieldParams(Section):
     occupancy_dilate: int | None = Field(None, ge=0)
     hull_init_steps: int | None = Field(None, ge=0)
     explore_samples: int | None = Field(None, ge=0)
+    pose_refine_lr: float | None = Field(None, ge=0, description="per-video pose refinement "
+                                         "in a joint field (0: off)")  # fmt: skip
+    pose_refine_from_step: int | None = Field(None, ge=0)
     # execution
     compile: bool | None = Field(None, description="torch.compile the field (never required)")
     autocast: Literal["off", "bf16", "fp16"] | None = Field(None, description="CUDA only")

@@ -29,7 +29,7 @@ class ReportData:
     evaluation: dict | None = None  # data/eval/metrics.json
     dimensions: dict | None = None  # data/out/dimensions.json
     scale: dict | None = None  # data/fused/scale.json
-    registration: dict | None = None  # data/register/transforms.json
+    registration: dict | None = None  # data/refined/transforms.json (register + joint field)
     mesh: dict | None = None  # data/metrics/mesh.json (coverage)
     contact_sheets: dict[str, bytes] = field(default_factory=dict)  # video -> JPEG
 
@@ -102,9 +102,11 @@ def scale_section(s: dict) -> str:
 def registration_section(r: dict) -> str:
     keys = ["method", "hypothesis", "iou_mean", "iou_min", "fitness", "inlier_rmse_m",
             "scale_ratio", "scale_ratio_sigma"]  # fmt: skip
-    rows = [[v, *[x.get(k) for k in keys], "; ".join(map(str, x.get("warnings") or []))]
+    refined = ["rotation_deg", "center_shift_mm"]  # the joint field's correction, if any
+    rows = [[v, *[x.get(k) for k in keys], *[(x.get("refinement") or {}).get(k) for k in refined],
+             "; ".join(map(str, x.get("warnings") or []))]
             for v, x in r.get("videos", {}).items()]  # fmt: skip
-    return table(["video", *keys, "warnings"], rows)
+    return table(["video", *keys, "refined by (deg)", "centre moved (mm)", "warnings"], rows)
 
 
 def coverage_section(m: dict) -> str:

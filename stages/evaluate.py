@@ -3,7 +3,7 @@
     python -m stages.evaluate --params params.yaml \\
         --in-textured data/out/textured --in-mesh data/out/mesh.ply \\
         --in-frames data/frames --in-sfm data/sfm --in-markers data/markers \\
-        --in-masks data/masks --in-register data/register/transforms.json \\
+        --in-masks data/masks --in-register data/refined/transforms.json \\
         --out-metrics data/eval/metrics.json --out-csv data/eval/frames.csv \\
         --out-images data/eval/side_by_side
 

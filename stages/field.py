@@ -166,7 +166,8 @@ def main(
 
 def write_outputs(outputs, result, bounds: ObjectBounds, *, cfg_dict, field: FieldParams,
                   views, scaled, video, key, resumed, times,
-                  extra_info: dict | None = None) -> None:  # fmt: skip
+                  extra_info: dict | None = None,
+                  extra_metrics: dict | None = None) -> None:  # fmt: skip
     rows = with_s_per_step(result.log)
     steps = int(rows[-1]["step"]) if rows else int(cfg_dict["steps"])
     final = {"loss": _final(rows, "loss"), "psnr": _final(rows, "psnr"),
@@ -197,6 +198,7 @@ def write_outputs(outputs, result, bounds: ObjectBounds, *, cfg_dict, field: Fie
         "train_s": round(times["train"], 2), "stage_s": round(times["stage"], 2),
         "resumed": resumed, "units": "m" if scaled else "sfm", "radius": bounds.radius,
         "hull_extents": [float(e) for e in bounds.hull_hi - bounds.hull_lo],
+        **(extra_metrics or {}),
     }  # fmt: skip
     out_field, out_log = Path(outputs["field"]), Path(outputs["log"])
     write_field(out_field, state, info)

@@ -5,7 +5,8 @@
         --in-masks data/masks --in-register data/register/transforms.json \\
         --in-fields data/fields \\
         --out-field data/joint --out-log data/plots/joint_field.csv \\
-        --out-metrics data/metrics/joint_field.json [--work data/work/joint_field]
+        --out-metrics data/metrics/joint_field.json \\
+        --out-register data/refined/transforms.json [--work data/work/joint_field]
 
 World = the reference video's board frame (metres, z up): every other video's cameras
 are mapped there with the register stage's ``ref_from_video``. The object's region is
@@ -15,6 +16,11 @@ shape (``joint_field.warm_start``; the per-video fields normally use a shorter
 preset, and then the hull fit of all videos is the start). Training is the per-video
 `field` code as is, with the same resumable checkpoints (``--work``) and outputs
 (``read_field`` format).
+
+Pose refinement (``pose_refine_lr``, pipeline/field/poses.py): the field also corrects
+every other video's registration rigidly while it trains; ``--out-register`` is the
+register stage's file with those corrections applied (``ref_from_video``) and recorded
+(``refinement``). The stages after this one take their cameras from it.
 """
 
 from __future__ import annotations
@@ -28,16 +34,19 @@ import numpy as np
 
 from pipeline.field.bounds import object_bounds
 from pipeline.field.config import config_dict, resolve_preset
+from pipeline.field.poses import rotation_deg
 from pipeline.field.train import train_field
+from pipeline.io.atomic import write_json
 from pipeline.io.fanin import load_registered_views, read_registration
 from pipeline.io.field import read_field, save_checkpoint
+from pipeline.io.stage_inputs import read_stage_json
 from pipeline.params import BoundsParams, JointFieldParams, load_params
 from stages._common import run_stage, split_paths, stage_parser
 from stages.field import CHECKPOINT, CHECKPOINT_EVERY, cache_key, open_work, write_outputs
 
 STAGE = "joint_field"
 INPUTS = ["frames", "sfm", "markers", "masks", "register", "fields"]
-OUTPUTS = ["field", "log", "metrics"]
+OUTPUTS = ["field", "log", "metrics", "register"]
 DEFAULT_WORK = Path("data/work/joint_field")
 log = logging.getLogger(__name__)
 
@@ -66,6 +75,27 @@ def _is_schedule_key(key: str) -> bool:
              "max_resolution", "hidden_dim", "hidden_layers", "geo_feat_dim", "color_hidden_dim",
              "color_hidden_layers", "dir_encoding", "sh_degree"}  # fmt: skip
     return key not in shape
+
+
+def refined_registration(register: dict, corrections: dict[str, np.ndarray],
+                         center_m: np.ndarray) -> dict:  # fmt: skip
+    """The register stage's file with ref_from_video' = C ref_from_video per video and
+    each correction recorded: its angle and how far it moves the object's centre
+    ``center_m`` (identity, 0 deg / 0 mm, when refinement is off)."""
+    out = {**register, "videos": {}}
+    center = np.append(np.asarray(center_m, float), 1.0)
+    for video, rec in register["videos"].items():
+        c = corrections.get(video, np.eye(4))
+        ref_from_video = c @ np.asarray(rec["ref_from_video"], float).reshape(4, 4)
+        out["videos"][video] = {
+            **rec, "ref_from_video": ref_from_video.tolist(),
+            "refinement": {"rotation_deg": rotation_deg(c),
+                           "center_shift_mm": float(np.linalg.norm((c @ center - center)[:3])
+                                                    * 1e3),
+                           "correction": c.tolist()},
+        }  # fmt: skip
+    out["refined_by"] = "joint_field"
+    return out
 
 
 def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=None) -> None:
@@ -97,13 +127,27 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
         checkpoint_every=CHECKPOINT_EVERY,
         on_checkpoint=lambda state: save_checkpoint(work / CHECKPOINT, state),
     )  # fmt: skip
-    train_s = time.perf_counter() - t_train
+    times = {"train": time.perf_counter() - t_train}
     save_checkpoint(work / CHECKPOINT, result.state)
-    write_outputs(outputs, result, bounds, cfg_dict=cfg_dict, field=field, views=views,
-                  scaled=True, video="joint", key=key, resumed=resume is not None,
-                  times={"train": train_s, "stage": time.perf_counter() - t0},
-                  extra_info={"reference": reg.reference, "views_per_video": counts,
-                              "warm_start": warm is not None})  # fmt: skip
+    refined = refined_registration(read_stage_json(Path(inputs["register"]), "register"),
+                                   result.video_corrections, bounds.center)  # fmt: skip
+    moved = {v: r["refinement"] for v, r in refined["videos"].items() if v != reg.reference}
+    for v, r in moved.items():
+        log.info("joint_field: %s registration refined by %.3f deg, object centre moved "
+                 "%.3f mm", v, r["rotation_deg"], r["center_shift_mm"])  # fmt: skip
+    write_json(outputs["register"], refined)
+    times["stage"] = time.perf_counter() - t0
+    info = {"reference": reg.reference, "views_per_video": counts, "warm_start": warm is not None}
+    refinement = {v: {k: round(r[k], 4) for k in ("rotation_deg", "center_shift_mm")}
+                  for v, r in moved.items()}  # fmt: skip
+    try:
+        write_outputs(outputs, result, bounds, cfg_dict=cfg_dict, field=field, views=views,
+                      scaled=True, video="joint", key=key, resumed=resume is not None,
+                      times=times, extra_info=info,
+                      extra_metrics={"refinement": refinement})  # fmt: skip
+    except BaseException:  # no partial output: write_outputs removed its own
+        Path(outputs["register"]).unlink(missing_ok=True)
+        raise
 
 
 def cli(argv: list[str] | None = None) -> int:

@@ -2,7 +2,7 @@
 
     python -m stages.mesh --params params.yaml --in-field data/joint \\
         --in-sfm data/sfm --in-markers data/markers \\
-        --in-register data/register/transforms.json --in-scale data/fused/scale.json \\
+        --in-register data/refined/transforms.json --in-scale data/fused/scale.json \\
         --out-mesh data/out/mesh.ply --out-coverage data/out/coverage.npy \\
         --out-dimensions data/out/dimensions.json --out-metrics data/metrics/mesh.json
 

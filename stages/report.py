@@ -3,7 +3,7 @@
     python -m stages.report --params params.yaml \\
         --in-textured data/out/textured --in-eval data/eval/metrics.json \\
         --in-dimensions data/out/dimensions.json --in-scale data/fused/scale.json \\
-        --in-register data/register/transforms.json --in-mesh_metrics data/metrics/mesh.json \\
+        --in-register data/refined/transforms.json --in-mesh_metrics data/metrics/mesh.json \\
         --in-masks data/masks --in-viewer pipeline/assets/model-viewer/model-viewer-umd.min.js \\
         --out-report data/out/report.html
 

@@ -3,7 +3,7 @@
     python -m stages.texture --params params.yaml \\
         --in-mesh data/decimated/mesh.ply --in-field data/joint \\
         --in-frames data/frames --in-sfm data/sfm --in-markers data/markers \\
-        --in-masks data/masks --in-register data/register/transforms.json \\
+        --in-masks data/masks --in-register data/refined/transforms.json \\
         --out-textured data/out/textured --out-metrics data/metrics/texture.json
 
 xatlas unwraps the mesh into a ``texture.size`` atlas; every texel gets its surface

@@ -14,18 +14,18 @@ from scipy import ndimage
 
 from pipeline import cli
 from pipeline.cameras import Intrinsics
+from pipeline.carve import carve_coarse_to_fine
 from pipeline.errors import InputError, ParamsError
 from pipeline.geometry import look_at_cam_from_world
-from pipeline.hull import VoxelGrid, carve, project, render_silhouette
+from pipeline.hull import VoxelGrid, carve, project, project_opencv, render_silhouette
 from pipeline.io.atomic import write_json
 from pipeline.io.mask_box import set_mask_box_text, write_mask_box
 from pipeline.io.masks import read_masks, write_masks
-from pipeline.mask.carve import carve_coarse_to_fine
 from pipeline.mask.quality import check_video, flag_frames, mask_stats
 from pipeline.mask.refine import Seeds, fill_holes, largest_component, segment
 from pipeline.mask.region import Region, regrid
 from pipeline.mask.sheet import contact_sheet, encode_jpeg
-from pipeline.mask.views import View, iou, project_fast, scene_centre
+from pipeline.mask.views import View, iou, scene_centre
 from pipeline.params import MaskBox, MaskParams, load_params
 from tests._shared import REPO
 
@@ -57,11 +57,11 @@ def scene():
 # --- fast paths agree with their references ------------------------------------------------
 
 
-def test_project_fast_matches_opencv():
+def test_project_matches_opencv():
     pts = np.random.default_rng(1).normal(0, 0.1, (5000, 3)) + [0, 0, 0.5]
     cam = np.eye(4)
-    a, da = project(pts, K, cam)
-    b, db = project_fast(pts, K, cam)
+    a, da = project_opencv(pts, K, cam)
+    b, db = project(pts, K, cam)
     assert np.array_equal(da, db) and np.abs(a - b).max() < 1e-6
 
 

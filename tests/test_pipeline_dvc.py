@@ -178,6 +178,14 @@ def test_registration_finds_the_flip(project, repro):
     pts = gt.object_mesh("flipped").vertices
     err = transform_points(got, pts) - transform_points(truth, pts)
     assert np.sqrt((err**2).sum(1).mean()) <= 0.002
+    # the joint field refines it (pose refinement): what the later stages use
+    refined = read_json(project / "data/refined/transforms.json")
+    fine = np.asarray(refined["videos"]["flipped"]["ref_from_video"])
+    coarse_deg = rotation_angle_deg(got[:3, :3] @ truth[:3, :3].T)
+    fine_deg = rotation_angle_deg(fine[:3, :3] @ truth[:3, :3].T)
+    assert fine_deg <= max(0.6, 0.75 * coarse_deg), (coarse_deg, fine_deg)
+    assert refined["videos"]["flipped"]["refinement"]["rotation_deg"] > 0
+    np.testing.assert_array_equal(refined["videos"]["upright"]["ref_from_video"], np.eye(4))
 
 
 def test_final_mesh_is_complete_metric_and_closed(project, repro):

@@ -236,3 +236,27 @@ def test_register_stage_writes_nothing_on_failure(gt, stage_inputs, tmp_path):
     with pytest.raises(ReconstructionError, match="flipped"):
         register_stage.main({"register": P}, ins, outs)
     assert not outs["register"].exists() and not outs["metrics"].exists()
+
+
+# (iou_mean, photo_corr, color_corr, fitness) of the hypotheses of two demo runs as
+# measured (the register stage's transforms.json), the right one first: the box and its
+# turned twins tie on silhouettes; the frames' print tells them apart, not the fitness
+# nor the best IoU
+MEASURED_TIES = [
+    [(0.9693, 0.182, 0.624, 0.671), (0.9716, 0.077, 0.361, 0.848),
+     (0.9700, 0.015, 0.394, 0.863), (0.9700, 0.007, 0.583, 0.681)],
+    [(0.9709, 0.231, 0.554, 0.680), (0.9703, 0.077, 0.298, 0.834),
+     (0.9707, 0.041, 0.367, 0.839), (0.9700, 0.031, 0.559, 0.644)],
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("run", range(len(MEASURED_TIES)))
+def test_symmetric_twins_are_told_apart_by_the_print(run):
+    from pipeline.register.pair import Hypothesis, choose
+
+    hyps = [Hypothesis(f"h{i}", np.eye(4), fit, 1e-3, iou, iou, iou, iou, color, photo)
+            for i, (iou, photo, color, fit) in enumerate(MEASURED_TIES[run])]  # fmt: skip
+    assert choose(hyps, iou_tie=0.02)[0].label == "h0"
+    # outside the tie, the silhouettes decide whatever the print says
+    hyps[1].iou_mean = hyps[0].iou_mean + 0.05
+    assert choose(hyps, iou_tie=0.02)[0].label == "h1"

@@ -32,9 +32,10 @@ import numpy as np
 from scipy import ndimage
 
 from pipeline.cameras import Intrinsics
+from pipeline.carve import carve_coarse_to_fine
 from pipeline.errors import InputError, ReconstructionError
 from pipeline.geometry import camera_centers, make_transform
-from pipeline.hull import VoxelGrid, carve, hull_bounds, largest_component
+from pipeline.hull import VoxelGrid, hull_bounds, largest_component
 from pipeline.params import BoundsParams
 
 log = logging.getLogger(__name__)
@@ -107,8 +108,9 @@ def _even_subset(n: int, k: int) -> np.ndarray:
 
 def _hull(grid, masks, intrinsics, cfw, params: BoundsParams, frustums: bool = True) -> np.ndarray:
     views = max(1, int(np.ceil(params.min_view_fraction * len(masks)))) if frustums else 1
-    occ = carve(grid, masks, intrinsics, cfw, max_misses=params.max_misses,
-                dilate_px=params.dilate_px, min_views=views)  # fmt: skip
+    # coarse to fine: hull.carve's result, testing the voxels near the hull's surface only
+    occ = carve_coarse_to_fine(grid, masks, intrinsics, cfw, max_misses=params.max_misses,
+                               dilate_px=params.dilate_px, min_views=views)  # fmt: skip
     return largest_component(occ)
 
 

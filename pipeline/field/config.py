@@ -66,6 +66,11 @@ class FieldConfig:
     occupancy_dilate: int = 1  # cells added around occupancy_init (visual hull)
     hull_init_steps: int = 200  # SDF regression to the hull before rendering (0: off)
     explore_samples: int = 32  # mask rays that find no surface: this many hull samples
+    # per-video rigid corrections of every video but the first (pipeline/field/poses.py;
+    # only with several videos): Adam lr (radians / unit lengths per step; 0: off), and
+    # the step they start at (the shape has to be roughly there first)
+    pose_refine_lr: float = 5e-4
+    pose_refine_from_step: int = 200
     # execution
     compile: bool = False
     autocast: Literal["off", "bf16", "fp16"] = "off"  # only ever used on CUDA
@@ -80,7 +85,7 @@ PRESETS: dict[str, FieldConfig] = {
         color_hidden_dim=32, color_hidden_layers=1, march_steps=192, samples_per_step=2**13,
         max_rays_per_step=2048, cos_anneal_steps=100, occupancy_resolution=32,
         occupancy_update_every=50, occupancy_warmup_steps=100, hull_init_steps=60,
-        inv_s_end=500.0,
+        inv_s_end=500.0, pose_refine_from_step=100,
         log_every=20,
     ),  # fmt: skip
     # CPU: DTU at 800x600 in <= 20 min on 2 cores
@@ -89,7 +94,7 @@ PRESETS: dict[str, FieldConfig] = {
     "gpu": FieldConfig(
         steps=20000, lr_warmup_steps=500, n_levels=16, log2_table_size=19,
         max_resolution=2048, start_levels=8, level_every=500, march_steps=1024,
-        hull_init_steps=500, inv_s_end=2000.0,
+        hull_init_steps=500, inv_s_end=2000.0, pose_refine_lr=2e-4, pose_refine_from_step=1000,
         samples_per_step=2**18, max_rays_per_step=2**16, cos_anneal_steps=2000,
         occupancy_resolution=128, occupancy_update_every=16, occupancy_warmup_steps=500,
         autocast="bf16", log_every=100,

@@ -78,6 +78,7 @@ class _DensityTrainer(_Trainer):
         self.use_amp = dev.type == "cuda" and fc.autocast != "off"
         self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(fc.autocast)
         self.dt = 2.0 / fc.march_steps  # sample spacing (unit lengths) = every sample's delta
+        self.poses, self.pose_opt = None, None  # no pose refinement for the baseline
 
     def fit_hull(self) -> None:  # the NeuS warm start regresses an SDF: nothing to do here
         return

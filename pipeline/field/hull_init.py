@@ -43,11 +43,12 @@ def strict_hull(occ: np.ndarray, views, unit_from_world: np.ndarray) -> np.ndarr
     for v in views:
         if v.mask is None:
             continue
-        uv, depth = project(world, v.intrinsics, v.cam_from_world)
+        alive = np.flatnonzero(keep)  # a cell one view removed needs no other view
+        uv, depth = project(world[alive], v.intrinsics, v.cam_from_world)
         col, row = np.floor(uv[:, 0] + 0.5).astype(int), np.floor(uv[:, 1] + 0.5).astype(int)
         h, w = v.mask.shape
         seen = (depth > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
-        keep[seen] &= v.mask[row[seen], col[seen]]
+        keep[alive[seen]] = v.mask[row[seen], col[seen]]
     out = np.zeros(occ.size, bool)
     out[idx[keep]] = True
     return out.reshape(occ.shape)

@@ -26,6 +26,7 @@ from pipeline.errors import InputError, ReconstructionError
 from pipeline.field.config import FieldConfig, config_dict, resolve_preset
 from pipeline.field.hull_init import fit_to_hull, strict_hull
 from pipeline.field.model import NeuSField
+from pipeline.field.poses import VideoPoses, linearised_sdf
 from pipeline.field.render import (
     OccupancyGrid,
     accumulate,
@@ -50,6 +51,9 @@ class TrainResult:
     log: list[dict] = field(default_factory=list)  # one row per log_every steps
     state: dict = field(default_factory=dict)  # full resumable state (as checkpoints)
     occupancy: OccupancyGrid | None = None
+    # per video (pose refinement, several videos only): [4, 4] rigid in metres,
+    # world_from_cam' = C world_from_cam; empty when off
+    video_corrections: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def pick_device(device: str) -> torch.device:
@@ -120,6 +124,23 @@ class _Trainer:
         use_amp = dev.type == "cuda" and fc.autocast != "off"
         self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(fc.autocast)
         self.use_amp = use_amp
+        self._init_poses()
+
+    def _init_poses(self) -> None:
+        self.poses, self.pose_opt = None, None
+        if self.cfg.pose_refine_lr > 0 and len(self.views.video_names) > 1:
+            self.poses = VideoPoses(len(self.views.video_names)).to(self.dev)
+            self.pose_opt = torch.optim.Adam(self.poses.parameters(), lr=self.cfg.pose_refine_lr,
+                                             betas=(0.9, 0.99))  # fmt: skip
+
+    def refining_poses(self) -> bool:
+        return self.poses is not None and self.step >= self.cfg.pose_refine_from_step
+
+    def video_corrections(self, unit_from_world: np.ndarray) -> dict[str, np.ndarray]:
+        if self.poses is None:
+            return {}
+        mats = self.poses.world_corrections(unit_from_world)
+        return dict(zip(self.views.video_names, mats, strict=True))
 
     def fit_hull(self) -> None:
         """Start the SDF from the visual hull (occupancy_init, undilated)."""
@@ -150,6 +171,9 @@ class _Trainer:
             "samples_per_ray": self.samples_per_ray,
             "log": list(self.log),
             "hull_fit_abs_err": self.hull_fit_err,
+            "poses": None if self.poses is None else {
+                "delta": self.poses.delta.detach().cpu().clone(),
+                "optimizer": copy.deepcopy(self.pose_opt.state_dict())},
         }
 
     def load(self, state: dict) -> None:
@@ -166,6 +190,10 @@ class _Trainer:
         self.samples_per_ray = float(state["samples_per_ray"])
         self.log = list(state["log"])
         self.hull_fit_err = state.get("hull_fit_abs_err")
+        if self.poses is not None:
+            with torch.no_grad():
+                self.poses.delta.copy_(state["poses"]["delta"])
+            self.pose_opt.load_state_dict(state["poses"]["optimizer"])
 
     # ------------------------------------------------------------------ one step
     def _schedule(self) -> None:
@@ -176,6 +204,8 @@ class _Trainer:
         f = lr_factor(step, cfg)
         for g in self.opt.param_groups:
             g["lr"] = cfg.lr * f
+        if self.pose_opt is not None:
+            self.pose_opt.param_groups[0]["lr"] = cfg.pose_refine_lr * f
         if step >= cfg.occupancy_warmup_steps and step % cfg.occupancy_update_every == 0:
             inv_s = float(self.model.inv_s().detach())
             band = cfg.occupancy_band * max(0.5 * math.sqrt(3.0) * self.grid.cell, 3.0 / inv_s)
@@ -188,7 +218,11 @@ class _Trainer:
         n_fg = int(round(n * cfg.fg_fraction))
         n_band = int(round((n - n_fg) * cfg.band_fraction))
         pix = self.views.sample(n_fg, n - n_fg - n_band, self.gen, n_band)
-        return self.views.rays(pix)
+        rays = self.views.rays(pix)
+        if self.poses is not None:  # every video's cameras where its correction puts them
+            rays["origins"], rays["dirs"] = self.poses.move_rays(rays["origins"], rays["dirs"],
+                                                                 rays["video"])  # fmt: skip
+        return rays
 
     def _evaluate(self, x: torch.Tensor, dirs: torch.Tensor):
         try:
@@ -216,12 +250,20 @@ class _Trainer:
         if len(x) > n:  # padded bucket
             sdf, grad, rgb = sdf[:n], grad[:n], rgb[:n]
         sdf, grad, rgb = sdf.float(), grad.float(), rgb.float()
+        dirs = s.dirs
+        if self.refining_poses():  # same values, plus the path to the videos' corrections
+            x_lifted, dirs = self.poses.lift(s.x, s.dirs, rays["video"][s.ray])
+            sdf = linearised_sdf(sdf, grad, x_lifted, s.x)
         cos_anneal = min(1.0, self.step / cfg.cos_anneal_steps) if cfg.cos_anneal_steps else 1.0
         inv_s = model.inv_s()
-        alpha = neus_alpha(sdf, grad, s.dirs, inv_s,
+        alpha = neus_alpha(sdf, grad, dirs, inv_s,
                            2.0 / cfg.march_steps, cos_anneal)  # fmt: skip
         acc = rgba_sums(composite(alpha, s.ray, n_rays), rgb, s.ray, n_rays)
         row = self.optimize(losses(cfg, rays, s.ray_ok, acc, grad))
+        if self.poses is not None:  # the largest correction so far (log / dvc plots)
+            delta = self.poses.delta.detach()
+            row["pose_rot_deg"] = math.degrees(float(delta[:, :3].norm(dim=1).max()))
+            row["pose_shift"] = float(delta[:, 3:].norm(dim=1).max())  # unit lengths
         return {**row, "s": float(inv_s.detach()), "n_rays": n_rays, "n_samples": n}
 
     def optimize(self, terms: dict[str, torch.Tensor], what: str = "field",
@@ -235,9 +277,14 @@ class _Trainer:
                 f"stopped{kept}. Check the cameras/masks, or lower field.lr"
             )
         self.opt.zero_grad(set_to_none=True)
+        refine = self.refining_poses()
+        if refine:
+            self.pose_opt.zero_grad(set_to_none=True)
         if loss.requires_grad:
             loss.backward()
             self.opt.step()
+            if refine:
+                self.pose_opt.step()
         self.step += 1
         row = {k: float(v.detach()) for k, v in terms.items()}
         row["psnr"] = -10.0 * math.log10(max(row.pop("mse"), 1e-10))
@@ -351,4 +398,5 @@ def _train(views, unit_from_world, cfg, occupancy_init, device, resume, init_mod
             on_checkpoint(tr.state())
     bar.close()
     tr.model.eval()
-    return TrainResult(tr.model, unit_from_world, tr.log, tr.state(), tr.grid)
+    return TrainResult(tr.model, unit_from_world, tr.log, tr.state(), tr.grid,
+                       tr.video_corrections(unit_from_world))

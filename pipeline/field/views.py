@@ -99,6 +99,10 @@ class ViewSet:
         band = np.concatenate(band) if band else np.zeros(0, np.int64)
         self.band = torch.from_numpy(band.astype(np.int64)).to(device)  # [P_band] global ids
         self.has_mask = torch.tensor([v.mask is not None for v in views], device=device)  # [V]
+        # videos in order of first appearance: the first is the reference (fan-in order)
+        self.video_names = list(dict.fromkeys(v.video for v in views))
+        self.video_of_view = torch.tensor([self.video_names.index(v.video) for v in views],
+                                          device=device)  # fmt: skip  # [V]
         self.width = torch.tensor([v.intrinsics.width for v in views], device=device)  # [V]
         k = np.array([[v.intrinsics.fx, v.intrinsics.fy, v.intrinsics.cx, v.intrinsics.cy]
                       for v in views])  # fmt: skip
@@ -166,4 +170,5 @@ class ViewSet:
             "mask": self.mask[pix].float(),  # [R]
             "has_mask": self.has_mask[view],  # [R] bool
             "view": view,
+            "video": self.video_of_view[view],  # [R] index into video_names
         }

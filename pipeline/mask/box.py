@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.carve import carve_coarse_to_fine
 from pipeline.errors import InputError
-from pipeline.mask.carve import carve_coarse_to_fine
 from pipeline.mask.geometric import ScenePoints, candidate_points, clusters
 from pipeline.mask.plane import TableCue
 from pipeline.mask.propagate import Refined, refine
 from pipeline.mask.refine import Seeds, clean, grabcut, seeds_from_projection, trimap
 from pipeline.mask.region import FIRST_VOXEL_PX, Region, grid_around
-from pipeline.mask.views import View, dilate, erode, project_fast, scene_centre, splat
+from pipeline.mask.views import View, dilate, erode, project, scene_centre, splat
 from pipeline.params import MaskParams
 from pipeline.synth.render import normalized_coords
 
@@ -123,7 +123,7 @@ def object_points_in_mask(
         xyz = xyz[good]
     if len(xyz) == 0:
         return xyz
-    uv, depth = project_fast(xyz, view.intr, view.cam_from_world)
+    uv, depth = project(xyz, view.intr, view.cam_from_world)
     col = np.floor(uv[:, 0] + 0.5).astype(np.int64)
     row = np.floor(uv[:, 1] + 0.5).astype(np.int64)
     h, w = view.shape

@@ -17,9 +17,9 @@ import numpy as np
 import open3d as o3d
 from scipy import ndimage
 
+from pipeline.carve import carve_coarse_to_fine
 from pipeline.errors import InputError
 from pipeline.hull import VoxelGrid, project
-from pipeline.mask.carve import carve_coarse_to_fine
 from pipeline.mask.plane import TableCue
 from pipeline.mask.propagate import parallel_map
 from pipeline.mask.region import (

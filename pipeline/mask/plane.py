@@ -14,8 +14,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from pipeline.hull import project
 from pipeline.mask.views import View, disc
-from pipeline.mask.views import project_fast as project
 from pipeline.synth.render import normalized_coords
 
 NEAR_MIN_DEG = 5.0

@@ -28,9 +28,9 @@ import numpy as np
 from joblib import Parallel, delayed
 from tqdm import tqdm
 
+from pipeline.carve import carve_coarse_to_fine
 from pipeline.errors import InputError
 from pipeline.hull import largest_component
-from pipeline.mask.carve import carve_coarse_to_fine
 from pipeline.mask.plane import TableCue
 from pipeline.mask.refine import Seeds, clean, seeds_from_projection, segment, work_box
 from pipeline.mask.region import Region, regrid, stand_on_table

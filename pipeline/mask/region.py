@@ -12,7 +12,7 @@ from scipy.spatial import ConvexHull, QhullError
 
 from pipeline.hull import VoxelGrid, hull_bounds
 from pipeline.mask.refine import fill_holes
-from pipeline.mask.views import View, disc, project_fast
+from pipeline.mask.views import View, disc, project
 
 VOXEL_PX = 1.5  # voxel side in pixels, at the views' median depth
 FIRST_VOXEL_PX = 5.0  # the first region only needs to be roughly right (and is carved
@@ -59,7 +59,7 @@ def splat_voxels(centers: np.ndarray, voxel_m: float, view: View) -> np.ndarray:
     out = np.zeros(view.shape, np.uint8)
     if len(centers) == 0:
         return out.astype(bool)
-    uv, depth = project_fast(centers, view.intr, view.cam_from_world)
+    uv, depth = project(centers, view.intr, view.cam_from_world)
     h, w = view.shape
     col = np.floor(uv[:, 0] + 0.5).astype(np.int64)
     row = np.floor(uv[:, 1] + 0.5).astype(np.int64)

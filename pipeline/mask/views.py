@@ -43,39 +43,11 @@ def views_from_cameras(cameras: CameraSet, images: dict[str, np.ndarray]) -> lis
     ]
 
 
-def project_fast(
-    points: np.ndarray, intr: Intrinsics, cam_from_world: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """``pipeline.hull.project`` (pixels [N, 2], depth [N]) with OpenCV's 5-coefficient
-    distortion written out in numpy: ~5x faster than cv2.projectPoints on many points
-    (tests/test_mask_carve.py checks they agree). Pixels are clipped to +-1e7."""
-    if not intr.has_distortion:
-        uv, depth = project(points, intr, cam_from_world)
-        return _finite(uv), depth
-    pts = np.asarray(points, np.float64)
-    cam = pts @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]  # [N, 3]
-    depth = cam[:, 2]
-    z = np.where(depth > 1e-12, depth, 1e-12)
-    x, y = cam[:, 0] / z, cam[:, 1] / z
-    r2 = x * x + y * y
-    radial = 1 + r2 * (intr.k1 + r2 * (intr.k2 + r2 * intr.k3))
-    xy2 = 2 * x * y
-    xd = x * radial + intr.p1 * xy2 + intr.p2 * (r2 + 2 * x * x)
-    yd = y * radial + intr.p1 * (r2 + 2 * y * y) + intr.p2 * xy2
-    return _finite(np.stack([intr.fx * xd + intr.cx, intr.fy * yd + intr.cy], 1)), depth
-
-
-def _finite(uv: np.ndarray) -> np.ndarray:
-    """Pixel coordinates bounded far outside any image: points behind or beside the camera
-    give huge or NaN values that would overflow integer pixel indices."""
-    return np.clip(np.nan_to_num(uv, nan=-1e7), -1e7, 1e7)
-
-
 def project_to_pixels(points: np.ndarray, view: View) -> tuple[np.ndarray, np.ndarray]:
     """Integer pixels (col, row) [M, 2] of the points [N, 3] that land in the image, and
     which points those are (bool [N])."""
     h, w = view.shape
-    uv, depth = project_fast(points, view.intr, view.cam_from_world)
+    uv, depth = project(points, view.intr, view.cam_from_world)
     pix = np.floor(uv + 0.5).astype(np.int64)  # pixel centres at integers
     ok = (depth > 0) & (pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)
     return pix[ok], ok

@@ -19,7 +19,7 @@ import numpy as np
 import open3d as o3d
 
 from pipeline.cameras import Intrinsics
-from pipeline.synth.render import lookup, normalized_coords, rgba8
+from pipeline.synth.render import lookup, pixel_grid_coords, rgba8
 from pipeline.synth.scene import TexturedMesh
 
 NO_HIT = -1
@@ -77,8 +77,7 @@ class MeshRenderer:
 
     def rays(self, intr: Intrinsics, cam_from_world: np.ndarray) -> np.ndarray:
         """Rays [H*W, 6] (origin, direction with camera z = 1) through every pixel centre."""
-        u, v = np.meshgrid(np.arange(intr.width, dtype=float), np.arange(intr.height, dtype=float))
-        xy = normalized_coords(intr, u, v).reshape(-1, 2)  # [H*W, 2]
+        xy = pixel_grid_coords(intr).reshape(-1, 2)  # [H*W, 2]
         rot = np.asarray(cam_from_world, float)[:3, :3].T  # world_from_cam rotation
         origin = -rot @ np.asarray(cam_from_world, float)[:3, 3]
         rays = np.empty((len(xy), 6), np.float32)

@@ -27,6 +27,7 @@ casts every ray and shades every hit the obvious way; the two agree (tested).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -35,6 +36,7 @@ import open3d as o3d
 
 from pipeline.cameras import Intrinsics
 from pipeline.errors import ParamsError
+from pipeline.hull import project
 from pipeline.params import BoardParams
 from pipeline.synth.scene import (
     TABLE_SIDE_M,
@@ -78,16 +80,24 @@ def normalized_coords(intr: Intrinsics, u: np.ndarray, v: np.ndarray) -> np.ndar
         return ((pts - [intr.cx, intr.cy]) / [intr.fx, intr.fy]).reshape(*np.shape(u), 2)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     out = cv2.undistortPoints(pts, intr.K, intr.dist, criteria=crit)
-    back, _ = cv2.projectPoints(
-        np.concatenate([out, np.ones_like(out[..., :1])], -1), np.zeros(3), np.zeros(3),
-        intr.K, intr.dist,
-    )  # fmt: skip
-    if not np.all(np.abs(back - pts) < 1e-4):
+    back, _ = project(np.concatenate([out, np.ones_like(out[..., :1])], -1).reshape(-1, 3),
+                      intr, np.eye(4))  # fmt: skip
+    if not np.all(np.abs(back - pts.reshape(-1, 2)) < 1e-4):
         raise ParamsError(
             f"distortion k1={intr.k1}, k2={intr.k2} cannot be inverted over the whole image: "
             "use milder values"
         )
     return out.reshape(*np.shape(u), 2)
+
+
+@functools.lru_cache(maxsize=8)
+def pixel_grid_coords(intr: Intrinsics) -> np.ndarray:
+    """normalized_coords of every pixel centre [H, W, 2] (read-only; cached per camera:
+    renders of many frames of one camera undistort the grid once)."""
+    u, v = np.meshgrid(np.arange(intr.width, dtype=float), np.arange(intr.height, dtype=float))
+    out = normalized_coords(intr, u, v)
+    out.setflags(write=False)
+    return out
 
 
 def rgba8(img: np.ndarray) -> np.ndarray:

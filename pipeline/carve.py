@@ -1,5 +1,5 @@
 """Coarse-to-fine visual hull: the same occupancy as ``pipeline.hull.carve``, tested on a
-fraction of the voxels (the slow, obvious reference; tests/test_mask_carve.py checks that
+fraction of the voxels (the slow, obvious reference; tests/test_mask_units.py checks that
 they agree).
 
 Voxels are tested in blocks of 2^L x 2^L x 2^L first. In a view, a block is *out* when
@@ -18,8 +18,7 @@ import cv2
 import numpy as np
 
 from pipeline.cameras import Intrinsics
-from pipeline.hull import VoxelGrid
-from pipeline.mask.views import project_fast as project
+from pipeline.hull import VoxelGrid, project
 
 # The voxel centres of a block of n^3 voxels of side s lie within sqrt(3)/2 (n - 1) s of
 # its centre, so they project within that * f / depth of its centre's pixel; 1.5x covers

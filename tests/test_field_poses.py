@@ -1,0 +1,181 @@
+"""Per-video pose refinement in a joint field (pipeline/field/poses.py): the linearised
+gradient against plain autograd, the corrections' frames, resume, and (slow) a known
+registration error recovered on an analytic box seen by two "videos"."""
+
+from __future__ import annotations
+
+import io
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F  # noqa: N812
+
+from pipeline.cameras import Intrinsics
+from pipeline.field.config import PRESETS
+from pipeline.field.poses import VideoPoses, linearised_sdf, reference_pose_grad, rotation_deg
+from pipeline.field.train import TrainView, train_field
+from pipeline.field.views import camera_rays
+from pipeline.geometry import look_at_cam_from_world, make_transform
+from pipeline.params import FieldParams
+from tests.test_field_core import assert_rel, randomised, small_params, sphere_views
+from tests.test_field_core import unit_from_world as sphere_unit_from_world
+
+
+def rot(axis, deg: float) -> np.ndarray:
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    t = np.radians(deg)
+    return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
+
+
+def test_linearised_pose_gradient_matches_autograd():
+    """The trainer's path (fast forward, SDF linearised in x) gives d loss / d delta of
+    plain autograd through the hash grid and MLP."""
+    cfg = replace(PRESETS["quick"], hidden_layers=2, n_levels=5, log2_table_size=12,
+                  max_resolution=96)  # fmt: skip
+    model = randomised(cfg)
+    poses = VideoPoses(3)
+    gen = torch.Generator().manual_seed(4)
+    with torch.no_grad():
+        poses.delta.copy_(torch.randn(2, 6, generator=gen) * 0.05)
+    x = torch.rand(700, 3, generator=gen) * 1.6 - 0.8  # [n, 3] moved samples
+    d = F.normalize(torch.randn(700, 3, generator=gen), dim=-1)
+    video = torch.randint(0, 3, (700,), generator=gen)
+    weight = torch.randn(700, generator=gen)
+    ref = reference_pose_grad(model, poses, x, d, video, weight)
+    poses.zero_grad(set_to_none=True)
+    sdf, grad, _ = model(x, d)
+    x_lifted, d_lifted = poses.lift(x, d, video)
+    torch.testing.assert_close(x_lifted, x, atol=1e-5, rtol=0)  # same values
+    torch.testing.assert_close(d_lifted, d, atol=1e-5, rtol=0)
+    (weight * linearised_sdf(sdf, grad, x_lifted, x)).sum().backward()
+    assert ref.abs().sum() > 0 and torch.all(ref[:, :] != 0)
+    assert_rel(poses.delta.grad, ref)
+
+
+def test_moved_rays_are_the_corrected_cameras_rays():
+    """move_rays in the unit frame == the rays of world_from_cam' = C world_from_cam."""
+    unit_from_world = make_transform(rot([0, 0, 1], 30) * 7.0, np.array([0.3, -0.2, 0.1]))
+    poses = VideoPoses(2)
+    with torch.no_grad():
+        poses.delta.copy_(torch.tensor([[0.02, -0.03, 0.01, 0.04, 0.01, -0.02]]))
+    c_ref, c = poses.world_corrections(unit_from_world)
+    np.testing.assert_allclose(c_ref, np.eye(4), atol=1e-12)
+    assert abs(np.linalg.det(c[:3, :3]) - 1) < 1e-9
+    intr = Intrinsics(64, 48, 60.0, 60.0, 31.5, 23.5)
+    cfw = look_at_cam_from_world(np.array([0.5, 0.1, 0.4]), np.array([0.0, 0.0, 0.05]))
+    u, v = np.meshgrid(np.arange(0, 64, 7), np.arange(0, 48, 7))
+    o, d = camera_rays(intr, unit_from_world @ np.linalg.inv(cfw), u.ravel(), v.ravel())
+    video = torch.ones(len(d), dtype=torch.long)
+    o2, d2 = poses.move_rays(torch.tensor(o).float(), torch.tensor(d).float(), video)
+    corrected = c @ np.linalg.inv(cfw)  # world_from_cam'
+    o3, d3 = camera_rays(intr, unit_from_world @ corrected, u.ravel(), v.ravel())
+    np.testing.assert_allclose(o2.numpy(), o3, atol=1e-5)
+    np.testing.assert_allclose(d2.numpy(), d3, atol=1e-5)
+
+
+def two_videos(views: list[TrainView], error: np.ndarray) -> list[TrainView]:
+    """Alternate views as videos a / b; b's cameras carry the registration error ``error``
+    (world [4, 4]: its cameras are given as cam_from_world @ error)."""
+    out = []
+    for i, v in enumerate(views):
+        cfw = v.cam_from_world @ error if i % 2 else v.cam_from_world
+        out.append(replace(v, video="ab"[i % 2], cam_from_world=cfw))
+    return [v for v in out if v.video == "a"] + [v for v in out if v.video == "b"]
+
+
+def test_resume_with_pose_refinement_gives_identical_poses():
+    views = two_videos(sphere_views(n=12), make_transform(np.eye(3), [0.002, 0.0, -0.001]))
+    cfg = small_params(steps=24, pose_refine_from_step=4)
+    full = train_field(views, sphere_unit_from_world(), cfg, progress=False)
+    assert set(full.video_corrections) == {"a", "b"}
+    np.testing.assert_array_equal(full.video_corrections["a"], np.eye(4))
+    assert not np.allclose(full.video_corrections["b"], np.eye(4))  # it moved
+    saved = {}
+
+    def keep(state):
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        saved.setdefault("bytes", buf.getvalue())
+
+    train_field(views, sphere_unit_from_world(), cfg, checkpoint_every=10, on_checkpoint=keep,
+                progress=False)  # fmt: skip
+    state = torch.load(io.BytesIO(saved["bytes"]), weights_only=False)
+    assert state["step"] == 10
+    resumed = train_field(views, sphere_unit_from_world(), cfg, resume=state, progress=False)
+    np.testing.assert_array_equal(resumed.video_corrections["b"], full.video_corrections["b"])
+    for k, p in full.model.state_dict().items():
+        assert torch.equal(p, resumed.model.state_dict()[k]), k
+
+
+def test_no_refinement_for_one_video_or_when_off():
+    views = sphere_views(n=6)
+    assert train_field(views, sphere_unit_from_world(), small_params(steps=3),
+                       progress=False).video_corrections == {}  # fmt: skip
+    off = small_params(steps=3, pose_refine_lr=0.0)
+    two = two_videos(views, np.eye(4))
+    assert train_field(two, sphere_unit_from_world(), off, progress=False).video_corrections == {}
+
+
+# ---------------------------------------------------------------- slow: a known error
+BOX_CENTER = np.array([0.01, -0.02, 0.04])
+BOX_HALF = np.array([0.035, 0.025, 0.04])
+
+
+def box_texture(p: np.ndarray) -> np.ndarray:
+    q = (p - BOX_CENTER) / BOX_HALF
+    return np.clip(np.stack([0.5 + 0.4 * np.sin(6 * q[:, 0] + 2 * q[:, 2]),
+                             0.5 + 0.4 * np.sin(5 * q[:, 1] + 1), 0.5 + 0.4 * np.cos(4 * q[:, 2])],
+                            -1), 0, 1)  # fmt: skip
+
+
+def box_views(n: int = 32, w: int = 160, h: int = 120, dist: float = 0.32) -> list[TrainView]:
+    """Analytic renders of a textured box (slab intersection), exact masks, all around."""
+    rng = np.random.default_rng(1)
+    f = w / (2 * np.tan(np.radians(40.0) / 2))
+    intr = Intrinsics(w, h, f, f, (w - 1) / 2, (h - 1) / 2)
+    uu, vv = np.meshgrid(np.arange(w), np.arange(h))
+    views = []
+    for i in range(n):
+        z = 0.85 - 1.6 * (i + 0.5) / n
+        phi = np.pi * (3 - np.sqrt(5)) * i
+        eye = BOX_CENTER + dist * np.array([np.sqrt(1 - z * z) * np.cos(phi),
+                                            np.sqrt(1 - z * z) * np.sin(phi), z])  # fmt: skip
+        cfw = look_at_cam_from_world(eye, BOX_CENTER)
+        o, d = camera_rays(intr, np.linalg.inv(cfw), uu.ravel(), vv.ravel())
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0 = (BOX_CENTER - BOX_HALF - o) / d
+            t1 = (BOX_CENTER + BOX_HALF - o) / d
+        near = np.minimum(t0, t1).max(1)
+        far = np.maximum(t0, t1).min(1)
+        hit = far > np.maximum(near, 0)
+        p = o + near[:, None] * d
+        img = np.where(hit[:, None], box_texture(p), 0.3 + 0.2 * rng.random((len(d), 3)))
+        views.append(TrainView(f"v{i:02d}", (img.reshape(h, w, 3) * 255 + 0.5).astype(np.uint8),
+                               hit.reshape(h, w), intr, cfw))  # fmt: skip
+    return views
+
+
+@pytest.mark.slow
+def test_refinement_recovers_a_known_registration_error():
+    """Video b's cameras are off by 1.5 deg and ~2 mm (a registration error); the joint
+    field's correction undoes most of it (measured: 0.50 deg left)."""
+    error = make_transform(rot([1, 2, 0.5], 1.5), np.array([0.0015, -0.001, 0.001]))
+    # rotate about the box centre so the test reads in object terms
+    about = make_transform(np.eye(3), BOX_CENTER)
+    error = about @ error @ np.linalg.inv(about)
+    views = two_videos(box_views(), error)
+    s = 1 / 0.075
+    unit_from_world = make_transform(np.eye(3) * s, -s * BOX_CENTER)
+    result = train_field(views, unit_from_world, FieldParams(preset="quick", steps=600),
+                         progress=False)  # fmt: skip
+    left = result.video_corrections["b"] @ np.linalg.inv(error)  # identity if recovered
+    corners = BOX_CENTER + BOX_HALF * np.array(np.meshgrid(*[[-1, 1]] * 3)).reshape(3, -1).T
+    moved = corners @ left[:3, :3].T + left[:3, 3] - corners
+    before = corners @ np.linalg.inv(error)[:3, :3].T + np.linalg.inv(error)[:3, 3] - corners
+    rms_left, rms_before = (float(np.sqrt((m**2).sum(1).mean())) for m in (moved, before))
+    # at 160 x 120 px a pixel is ~1.5 mm on the box: 0.5 deg is a quarter of one there
+    assert rotation_deg(left) < 0.5 * rotation_deg(error), rotation_deg(left)
+    assert rms_left < 0.5 * rms_before, (rms_left, rms_before)
