@@ -45,6 +45,7 @@ stages:
         - pipeline/frames.py
         - pipeline/mask
         - pipeline/hull.py
+        - pipeline/carve.py
         - pipeline/cameras.py
         - pipeline/geometry.py
         - pipeline/io/cameras.py
@@ -78,6 +79,7 @@ stages:
         - pipeline/field
         - pipeline/synth
         - pipeline/hull.py
+        - pipeline/carve.py
         - pipeline/cameras.py
         - pipeline/geometry.py
         - pipeline/io/fanin.py
@@ -158,6 +160,7 @@ stages:
         - pipeline/field
         - pipeline/synth
         - pipeline/hull.py
+        - pipeline/carve.py
         - pipeline/cameras.py
         - pipeline/geometry.py
         - pipeline/io/fanin.py
