@@ -26,9 +26,11 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
 COPY = ["pyproject.toml", "dvc.yaml", "params.yaml", "pipeline", "stages", ".dvc/config",
         ".dvcignore", ".gitignore"]  # fmt: skip
 VARIANTS = {
@@ -94,6 +96,38 @@ def timed_repro(root: Path) -> tuple[dict[str, float], float, int, list[str]]:
     return times, total, rc, tail
 
 
+def registration_errors(root: Path, capture: Path) -> dict | None:
+    """Per other video: rotation error (deg) and the object's points' RMS offset (mm)
+    against the capture's ground truth, for the register stage's result and for the
+    joint field's refinement of it."""
+    from pipeline.geometry import rotation_angle_deg, transform_points
+    from pipeline.io.capture import read_ground_truth
+
+    if not (capture / "ground_truth.json").exists():
+        return None
+    gt = read_ground_truth(capture / "ground_truth.json")
+    out = {}
+    for name, rel in (("register", "data/register/transforms.json"),
+                      ("refined", "data/refined/transforms.json")):  # fmt: skip
+        path = root / rel
+        if not path.exists():
+            continue
+        reg = json.loads(path.read_text())
+        ref = reg["reference"]
+        for video, rec in reg["videos"].items():
+            if video == ref:
+                continue
+            truth = gt.videos[ref].world_from_object @ np.linalg.inv(
+                gt.videos[video].world_from_object)
+            got = np.asarray(rec["ref_from_video"], float)
+            pts = gt.object_mesh(video).vertices
+            err = transform_points(got, pts) - transform_points(truth, pts)
+            out.setdefault(video, {})[name] = {
+                "rotation_deg": round(rotation_angle_deg(got[:3, :3] @ truth[:3, :3].T), 3),
+                "points_rms_mm": round(float(np.sqrt((err**2).sum(1).mean()) * 1e3), 3)}
+    return out
+
+
 def summary(root: Path) -> dict:
     def read(rel: str) -> dict | None:
         path = root / rel
@@ -136,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         report = {"variant": args.variant, "overrides": VARIANTS[args.variant],
                   "capture": str(args.capture), "returncode": rc, "total_s": round(total, 1),
                   "stage_s": stages, **summary(root),
+                  "registration_error": registration_errors(root, args.capture),
                   "output_tail": tail if rc != 0 else [],
                   "machine": {"cpus": os.cpu_count(),
                               "load_avg_1_5_15": list(os.getloadavg())}}  # fmt: skip

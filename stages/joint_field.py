@@ -48,6 +48,7 @@ STAGE = "joint_field"
 INPUTS = ["frames", "sfm", "markers", "masks", "register", "fields"]
 OUTPUTS = ["field", "log", "metrics", "register"]
 DEFAULT_WORK = Path("data/work/joint_field")
+LARGE_CORRECTION = (2.0, 3.0)  # deg, mm: more than registration leaves (it validates to ~1)
 log = logging.getLogger(__name__)
 
 
@@ -135,6 +136,10 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     for v, r in moved.items():
         log.info("joint_field: %s registration refined by %.3f deg, object centre moved "
                  "%.3f mm", v, r["rotation_deg"], r["center_shift_mm"])  # fmt: skip
+        if r["rotation_deg"] > LARGE_CORRECTION[0] or r["center_shift_mm"] > LARGE_CORRECTION[1]:
+            log.warning("joint_field: the correction of %s is large: its registration was off "
+                        "by that much, or the refinement drifted (set joint_field."
+                        "pose_refine_lr: 0 to compare)", v)  # fmt: skip
     write_json(outputs["register"], refined)
     times["stage"] = time.perf_counter() - t0
     info = {"reference": reg.reference, "views_per_video": counts, "warm_start": warm is not None}

@@ -37,11 +37,12 @@ def fan(tmp_path_factory):
     (root / "fields").mkdir()  # no per-video fields: the joint field starts from the hull
     write_json(root / "scale.json", {"reference": "upright", "fused_rel_sigma": 0.002})
     inputs |= {"fields": root / "fields", "scale": root / "scale.json", "work": root / "work"}
-    out = {"field": root / "joint", "log": root / "joint.csv", "metrics": root / "joint.json"}
+    out = {"field": root / "joint", "log": root / "joint.csv", "metrics": root / "joint.json",
+           "register": root / "refined.json"}  # fmt: skip
     joint_stage.main({"joint_field": JOINT, "bounds": BoundsParams()}, inputs, out)
     mesh_out = {"mesh": root / "out/mesh.ply", "coverage": root / "out/coverage.npy",
                 "dimensions": root / "out/dimensions.json", "metrics": root / "mesh.json"}
-    mesh_in = {**inputs, "field": out["field"]}
+    mesh_in = {**inputs, "field": out["field"], "register": out["register"]}
     mesh_stage.main({"mesh": MeshParams(resolution=128, device="cpu")}, mesh_in, mesh_out)
     return gt, root, inputs, out, mesh_out
 
@@ -57,6 +58,39 @@ def test_views_are_mapped_into_the_reference_frame(fan):
     object_from_cam = np.linalg.inv(gt_f.world_from_object) @ gt_f.world_from_cam[i]
     expected = np.linalg.inv(gt_u.world_from_object @ object_from_cam)
     np.testing.assert_allclose(v.cam_from_world, expected, atol=1e-9)
+
+
+def test_refined_registration_file(fan):
+    """The quick preset does not refine: the refined file is the registration as given,
+    with the (identity) correction recorded; the later stages read it."""
+    _, _, inputs, out, _ = fan
+    refined = read_json(out["register"])
+    given = read_json(inputs["register"])
+    assert refined["reference"] == given["reference"] == "upright"
+    moved = refined["videos"]["flipped"]["refinement"]
+    assert moved["rotation_deg"] == 0 and moved["center_shift_mm"] == 0
+    np.testing.assert_allclose(refined["videos"]["flipped"]["ref_from_video"],
+                               given["videos"]["flipped"]["ref_from_video"], atol=1e-12)
+    assert read_json(out["metrics"])["refinement"] == {"flipped": {"rotation_deg": 0.0,
+                                                                   "center_shift_mm": 0.0}}
+
+
+@pytest.mark.slow
+def test_default_preset_keeps_an_exact_registration(fan, tmp_path):
+    """Ground-truth cameras and registration, 320 x 240: what the default preset's
+    refinement corrects is its drift (measured 0.38 deg / 0.92 mm at 800 steps)."""
+    _, root, inputs, _, _ = fan
+    out = {"field": tmp_path / "joint", "log": tmp_path / "joint.csv",
+           "metrics": tmp_path / "joint.json", "register": tmp_path / "refined.json"}
+    params = JointFieldParams(preset="default", device="cpu", steps=800)
+    joint_stage.main({"joint_field": params, "bounds": BoundsParams()},
+                     {**inputs, "work": tmp_path / "work"}, out)  # fmt: skip
+    moved = read_json(out["register"])["videos"]["flipped"]["refinement"]
+    assert 0 < moved["rotation_deg"] < 0.6 and moved["center_shift_mm"] < 1.5, moved
+    c = np.asarray(moved["correction"])
+    given = read_json(inputs["register"])["videos"]["flipped"]["ref_from_video"]
+    np.testing.assert_allclose(read_json(out["register"])["videos"]["flipped"]["ref_from_video"],
+                               c @ np.asarray(given), atol=1e-12)  # fmt: skip
 
 
 def test_joint_mesh_is_the_whole_object_in_metres(fan):

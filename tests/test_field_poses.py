@@ -88,7 +88,7 @@ def two_videos(views: list[TrainView], error: np.ndarray) -> list[TrainView]:
 
 def test_resume_with_pose_refinement_gives_identical_poses():
     views = two_videos(sphere_views(n=12), make_transform(np.eye(3), [0.002, 0.0, -0.001]))
-    cfg = small_params(steps=24, pose_refine_from_step=4)
+    cfg = small_params(steps=24, pose_refine_lr=5e-4, pose_refine_from_step=4)
     full = train_field(views, sphere_unit_from_world(), cfg, progress=False)
     assert set(full.video_corrections) == {"a", "b"}
     np.testing.assert_array_equal(full.video_corrections["a"], np.eye(4))
@@ -112,10 +112,12 @@ def test_resume_with_pose_refinement_gives_identical_poses():
 
 def test_no_refinement_for_one_video_or_when_off():
     views = sphere_views(n=6)
-    assert train_field(views, sphere_unit_from_world(), small_params(steps=3),
+    on = small_params(steps=3, pose_refine_lr=5e-4)
+    assert train_field(views, sphere_unit_from_world(), on,
                        progress=False).video_corrections == {}  # fmt: skip
-    off = small_params(steps=3, pose_refine_lr=0.0)
     two = two_videos(views, np.eye(4))
+    assert PRESETS["quick"].pose_refine_lr == 0 < PRESETS["default"].pose_refine_lr
+    off = small_params(steps=3)  # the quick preset: off
     assert train_field(two, sphere_unit_from_world(), off, progress=False).video_corrections == {}
 
 
@@ -169,8 +171,10 @@ def test_refinement_recovers_a_known_registration_error():
     views = two_videos(box_views(), error)
     s = 1 / 0.075
     unit_from_world = make_transform(np.eye(3) * s, -s * BOX_CENTER)
-    result = train_field(views, unit_from_world, FieldParams(preset="quick", steps=600),
-                         progress=False)  # fmt: skip
+    # the quick preset has refinement off (too soft a surface on exact cameras); its
+    # settings with refinement on recover an error this large all the same
+    params = FieldParams(preset="quick", steps=600, pose_refine_lr=5e-4, pose_refine_from_step=100)
+    result = train_field(views, unit_from_world, params, progress=False)
     left = result.video_corrections["b"] @ np.linalg.inv(error)  # identity if recovered
     corners = BOX_CENTER + BOX_HALF * np.array(np.meshgrid(*[[-1, 1]] * 3)).reshape(3, -1).T
     moved = corners @ left[:3, :3].T + left[:3, 3] - corners

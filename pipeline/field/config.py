@@ -68,7 +68,10 @@ class FieldConfig:
     explore_samples: int = 32  # mask rays that find no surface: this many hull samples
     # per-video rigid corrections of every video but the first (pipeline/field/poses.py;
     # only with several videos): Adam lr (radians / unit lengths per step; 0: off), and
-    # the step they start at (the shape has to be roughly there first)
+    # the step they start at (the shape has to be roughly there first). Off in the quick
+    # preset: on exact cameras at 320 x 240 its ~1 mm soft surface let the corrections
+    # drift 2 deg / 3 mm; the default preset drifted 0.4 deg / 0.9 mm there, and took the
+    # demo's registration from 0.74 deg / 0.64 mm to 0.11 deg / 0.17 mm at 640 x 480
     pose_refine_lr: float = 5e-4
     pose_refine_from_step: int = 200
     # execution
@@ -85,7 +88,7 @@ PRESETS: dict[str, FieldConfig] = {
         color_hidden_dim=32, color_hidden_layers=1, march_steps=192, samples_per_step=2**13,
         max_rays_per_step=2048, cos_anneal_steps=100, occupancy_resolution=32,
         occupancy_update_every=50, occupancy_warmup_steps=100, hull_init_steps=60,
-        inv_s_end=500.0, pose_refine_from_step=100,
+        inv_s_end=500.0, pose_refine_lr=0.0,  # a quick field's surface is too soft to pose by
         log_every=20,
     ),  # fmt: skip
     # CPU: DTU at 800x600 in <= 20 min on 2 cores
