@@ -34,8 +34,8 @@ import numpy as np
 
 from pipeline.field.bounds import object_bounds
 from pipeline.field.config import config_dict, resolve_preset
-from pipeline.field.poses import rotation_deg
 from pipeline.field.train import train_field
+from pipeline.geometry import rotation_angle_deg
 from pipeline.io.atomic import write_json
 from pipeline.io.fanin import load_registered_views, read_registration
 from pipeline.io.field import read_field, save_checkpoint
@@ -90,7 +90,7 @@ def refined_registration(register: dict, corrections: dict[str, np.ndarray],
         ref_from_video = c @ np.asarray(rec["ref_from_video"], float).reshape(4, 4)
         out["videos"][video] = {
             **rec, "ref_from_video": ref_from_video.tolist(),
-            "refinement": {"rotation_deg": rotation_deg(c),
+            "refinement": {"rotation_deg": rotation_angle_deg(c[:3, :3]),
                            "center_shift_mm": float(np.linalg.norm((c @ center - center)[:3])
                                                     * 1e3),
                            "correction": c.tolist()},

@@ -14,20 +14,18 @@ import torch.nn.functional as F  # noqa: N812
 
 from pipeline.cameras import Intrinsics
 from pipeline.field.config import PRESETS
-from pipeline.field.poses import VideoPoses, linearised_sdf, reference_pose_grad, rotation_deg
+from pipeline.field.poses import VideoPoses, linearised_sdf, reference_pose_grad
 from pipeline.field.train import TrainView, train_field
 from pipeline.field.views import camera_rays
-from pipeline.geometry import look_at_cam_from_world, make_transform
+from pipeline.geometry import (
+    look_at_cam_from_world,
+    make_transform,
+    rotation_angle_deg,
+    rotation_from_axis_angle,
+)
 from pipeline.params import FieldParams
 from tests.test_field_core import assert_rel, randomised, small_params, sphere_views
 from tests.test_field_core import unit_from_world as sphere_unit_from_world
-
-
-def rot(axis, deg: float) -> np.ndarray:
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    t = np.radians(deg)
-    return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
 
 
 def test_linearised_pose_gradient_matches_autograd():
@@ -57,7 +55,8 @@ def test_linearised_pose_gradient_matches_autograd():
 
 def test_moved_rays_are_the_corrected_cameras_rays():
     """move_rays in the unit frame == the rays of world_from_cam' = C world_from_cam."""
-    unit_from_world = make_transform(rot([0, 0, 1], 30) * 7.0, np.array([0.3, -0.2, 0.1]))
+    turn = rotation_from_axis_angle([0, 0, 1], np.radians(30))
+    unit_from_world = make_transform(turn * 7.0, np.array([0.3, -0.2, 0.1]))
     poses = VideoPoses(2)
     with torch.no_grad():
         poses.delta.copy_(torch.tensor([[0.02, -0.03, 0.01, 0.04, 0.01, -0.02]]))
@@ -164,7 +163,8 @@ def box_views(n: int = 32, w: int = 160, h: int = 120, dist: float = 0.32) -> li
 def test_refinement_recovers_a_known_registration_error():
     """Video b's cameras are off by 1.5 deg and ~2 mm (a registration error); the joint
     field's correction undoes most of it (measured: 0.50 deg left)."""
-    error = make_transform(rot([1, 2, 0.5], 1.5), np.array([0.0015, -0.001, 0.001]))
+    turn = rotation_from_axis_angle([1, 2, 0.5], np.radians(1.5))
+    error = make_transform(turn, np.array([0.0015, -0.001, 0.001]))
     # rotate about the box centre so the test reads in object terms
     about = make_transform(np.eye(3), BOX_CENTER)
     error = about @ error @ np.linalg.inv(about)
@@ -181,5 +181,6 @@ def test_refinement_recovers_a_known_registration_error():
     before = corners @ np.linalg.inv(error)[:3, :3].T + np.linalg.inv(error)[:3, 3] - corners
     rms_left, rms_before = (float(np.sqrt((m**2).sum(1).mean())) for m in (moved, before))
     # at 160 x 120 px a pixel is ~1.5 mm on the box: 0.5 deg is a quarter of one there
-    assert rotation_deg(left) < 0.5 * rotation_deg(error), rotation_deg(left)
+    left_deg = rotation_angle_deg(left[:3, :3])
+    assert left_deg < 0.5 * rotation_angle_deg(error[:3, :3]), left_deg
     assert rms_left < 0.5 * rms_before, (rms_left, rms_before)

@@ -100,8 +100,3 @@ def reference_pose_grad(model, poses: VideoPoses, x: torch.Tensor, d: torch.Tens
     sdf, _ = model.sdf_geo(xl)
     (weight * sdf).sum().backward()
     return poses.delta.grad.clone()
-
-
-def rotation_deg(c: np.ndarray) -> float:
-    cos = (np.trace(c[:3, :3]) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
