@@ -147,10 +147,12 @@ texture:
   method: auto             # field (colour MLP along -normal, the paper) | frames (best views
                            # blended; keeps label text readable) | auto = frames
   padding_px: 4            # gutter between charts, filled by growing the charts
+  max_chart_frac: 0.02     # largest UV chart / surface area (0: no limit, ~10x slower)
   max_views: 48            # frames method: at most this many frames over all videos
   blend_views: 3           # frames method: best unoccluded views blended per texel
   min_cos: 0.2             # frames method: no views more grazing than this
   mask_erode_px: 2         # frames method: silhouette pixels are not used
+  balance_videos: true     # frames method: average the videos' best views (their lighting differs)
   visibility_tol_m: 0.001  # frames method: ray-cast depth test tolerance
   field_project_steps: 1   # field method: Newton steps onto the field's zero level
   eval_views: 8            # frames rerendered for the metrics (0: none)

@@ -303,6 +303,8 @@ class TextureParams(Section):
     )
     padding_px: int = Field(4, ge=1, le=32, description="texels between charts; charts grow "
                             "into this gutter so bilinear lookups never see the background")
+    max_chart_frac: float = Field(0.02, ge=0, le=1, description="largest UV chart as a share "
+                                  "of the surface area (0: no limit; unlimited is ~10x slower)")
     max_views: int = Field(48, ge=1, description="frames method: at most this many frames "
                            "(evenly over all videos)")  # fmt: skip
     blend_views: int = Field(3, ge=1, le=8, description="frames method: best views blended")
@@ -310,6 +312,9 @@ class TextureParams(Section):
                            "(cos of the viewing angle below this) are not used")  # fmt: skip
     mask_erode_px: int = Field(2, ge=0, description="frames method: object masks eroded by "
                                "this much (silhouette pixels mix in the background)")  # fmt: skip
+    balance_videos: bool = Field(True, description="frames method: blend each video's best "
+                                 "views on their own, then average the videos (weighted by "
+                                 "the frames that see the texel): the placements' lighting differs")
     visibility_tol_m: float = Field(0.001, gt=0, description="frames method: a texel is "
                                     "seen when the camera ray hits the mesh this close to it")
     field_project_steps: int = Field(1, ge=0, le=5, description="field method: Newton steps "

@@ -77,7 +77,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     t0 = time.perf_counter()
     verts, faces, vcolors = read_ply(inputs["mesh"])
     method = resolve_method(cfg.method, inputs)
-    atlas = unwrap(verts, faces, cfg.size, cfg.padding_px)
+    atlas = unwrap(verts, faces, cfg.size, cfg.padding_px, cfg.max_chart_frac)
     surface = texel_surface(verts, faces, atlas, grow_px=max(1, cfg.padding_px // 2))
     times["unwrap_s"] = time.perf_counter() - t0
     model, unit_from_world = load_model(Path(inputs["field"]), cfg.device)
@@ -87,7 +87,8 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     if method == "frames":
         views = reference_views(inputs, cfg.max_views)
         bake = bake_frames(surface, verts, faces, views, FramesBakeConfig(
-            cfg.blend_views, cfg.min_cos, cfg.mask_erode_px, cfg.visibility_tol_m))  # fmt: skip
+            cfg.blend_views, cfg.min_cos, cfg.mask_erode_px, cfg.visibility_tol_m,
+            cfg.balance_videos))  # fmt: skip
         seen = bake.weight > 0
         colors = bake.colors.copy()
         if not seen.all():  # never seen (e.g. hidden in every video): the field's colour

@@ -52,6 +52,50 @@ def test_atlas_keeps_faces_and_fits(baked):
     assert 0.3 < (~surface.grown).sum() / SIZE**2 < 1  # charts use a fair share of the atlas
 
 
+def _chart_area_fracs(atlas) -> np.ndarray:
+    """Each chart's share of the surface: charts are the faces joined by atlas vertices."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    f = atlas.faces
+    n_v = int(f.max()) + 1
+    rows = np.repeat(np.arange(len(f)), 3)  # face -> its atlas vertices, bipartite graph
+    g = coo_matrix((np.ones(rows.size), (rows, len(f) + f.ravel())),
+                   shape=(len(f) + n_v, len(f) + n_v))  # fmt: skip
+    _, label = connected_components(g, directed=False)
+    return label, label[: len(f)]
+
+
+@pytest.mark.parametrize("frac", [0.05, 0.2])
+def test_charts_stay_under_the_area_limit(baked, frac):
+    _, dec, _, _, _, _ = baked
+    atlas = unwrap(dec.vertices_m, dec.faces, SIZE, padding_px=4, max_chart_frac=frac)
+    np.testing.assert_array_equal(atlas.vmapping[atlas.faces], dec.faces)
+    v, f = dec.vertices_m, dec.faces
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    _, face_chart = _chart_area_fracs(atlas)
+    per_chart = np.bincount(face_chart, weights=area) / area.sum()
+    per_chart = per_chart[per_chart > 0]
+    assert per_chart.max() <= frac * 1.001
+    assert len(per_chart) >= 1 / frac  # the limit is what splits them
+    unlimited = unwrap(v, f, SIZE, padding_px=4, max_chart_frac=0.0)
+    unlimited_max = (np.bincount(_chart_area_fracs(unlimited)[1], weights=area) / area.sum()).max()
+    assert unlimited_max > frac  # without it a sphere is cut into few, large charts
+
+
+def test_packing_does_not_depend_on_the_mesh_units(baked):
+    """The same sphere in metres, cm-sized units and hundredths packs the same atlas
+    (xatlas alone failed outright at 1/100 and packed metre-scale meshes loosely)."""
+    _, dec, _, _, _, _ = baked
+    covered = []
+    for scale in (0.01, 1.0, 100.0):
+        v = dec.vertices_m * scale
+        surface = texel_surface(v, dec.faces, unwrap(v, dec.faces, SIZE), grow_px=2)
+        covered.append((~surface.grown).mean())
+    assert covered[0] > 0.3
+    np.testing.assert_allclose(covered, covered[0], atol=0.01)
+
+
 def test_vectorised_rasterizer_matches_reference(baked):
     _, _, atlas, _, _, _ = baked
     tri_xy = texel_coords(atlas.triangle_uvs()[:200].astype(np.float64), SIZE, SIZE)

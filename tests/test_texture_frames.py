@@ -104,3 +104,29 @@ def test_occluded_views_are_not_used(scene):
     # front-facing texels behind the box's near faces exist only for a box seen edge-on;
     # every texel the view sees is one the ray cast reaches first
     assert (bake.weight > 0).sum() > 0.2 * toward.sum()
+
+
+def test_videos_under_different_light_are_averaged(scene):
+    """A second video with the same cameras but 0.6x the light: each texel gets the
+    mean of the two videos' colours (0.8x the first video's), not one video's."""
+    dec, views, _ = scene
+    atlas = unwrap(dec.vertices_m, dec.faces, 128)
+    surface = texel_surface(dec.vertices_m, dec.faces, atlas, grow_px=0)
+    first = [TrainView(v.name, v.image, v.mask, v.intrinsics, v.cam_from_world, "a")
+             for v in even_subset(views, 6)]  # fmt: skip
+    dim = [TrainView(v.name, (v.image * 0.6).round().astype(np.uint8), v.mask, v.intrinsics,
+                     v.cam_from_world, "b") for v in first]  # fmt: skip
+    only_a = bake_frames(surface, dec.vertices_m, dec.faces, first, FramesBakeConfig(), False)
+    both = bake_frames(surface, dec.vertices_m, dec.faces, first + dim, FramesBakeConfig(), False)
+    seen = only_a.weight > 0
+    assert seen.mean() > 0.3
+    np.testing.assert_array_equal(both.seen_by, 2 * only_a.seen_by)
+    err = np.abs(both.colors[seen] - 0.8 * only_a.colors[seen]).max(1)
+    # the dim frames are less sharp, which reorders a few texels' best views (0.7 %)
+    assert np.quantile(err, 0.98) < 1.5 / 255, np.quantile(err, 0.98)
+    # one blend over all six views of a texel would weight the ties in any order: the
+    # dim copies (equal weights: same cameras) take some texels' best slots, not half
+    mixed = bake_frames(surface, dec.vertices_m, dec.faces, first + dim,
+                        FramesBakeConfig(balance_videos=False), False)  # fmt: skip
+    off = np.abs(mixed.colors[seen] - 0.8 * only_a.colors[seen]).max(1) > 4 / 255
+    assert off.mean() > 0.2

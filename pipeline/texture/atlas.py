@@ -22,6 +22,7 @@ import xatlas
 
 CHUNK_TEXELS = 1 << 22  # candidate texels per vectorised batch (memory bound)
 INSIDE_EPS = 1e-7
+UNWRAP_AREA = 100.0  # surface area the mesh is scaled to for xatlas (see unwrap)
 NEIGHBOURS = ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1))
 
 
@@ -38,16 +39,35 @@ class Atlas:
         return self.uvs[self.faces]
 
 
-def unwrap(vertices: np.ndarray, faces: np.ndarray, size: int, padding_px: int = 4) -> Atlas:
-    """Charts of the mesh packed into a ``size`` x ``size`` atlas, ``padding_px`` apart."""
+def unwrap(
+    vertices: np.ndarray, faces: np.ndarray, size: int, padding_px: int = 4,
+    max_chart_frac: float = 0.02,
+) -> Atlas:  # fmt: skip
+    """Charts of the mesh packed into a ``size`` x ``size`` atlas, ``padding_px`` apart.
+
+    The UVs do not depend on the mesh's scale, but xatlas' packing does: the mesh is
+    scaled to a surface area of UNWRAP_AREA first. In metres (a 0.03 m² object) its
+    estimate of texels per unit packed the demo's mesh into 33 % of a 2048² atlas (8 %
+    of a 512² one); scaled, 48 % (40 %).
+    ``max_chart_frac``: no chart larger than this share of the surface (0: no limit).
+    Unlimited, xatlas grows charts it then fails to flatten and splits again: on a
+    25k-face marching-cubes mesh 6-12 s instead of 2 s, for a fuller atlas (60-70 %)."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]],
+                                               v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())  # fmt: skip
+    scale = np.sqrt(UNWRAP_AREA / area) if area > 0 else 1.0
     atlas = xatlas.Atlas()
-    atlas.add_mesh(np.asarray(vertices, np.float32), np.asarray(faces, np.uint32))
+    atlas.add_mesh((v * scale).astype(np.float32), f.astype(np.uint32))
+    charts = xatlas.ChartOptions()
+    if max_chart_frac > 0:
+        charts.max_chart_area = max_chart_frac * UNWRAP_AREA
     pack = xatlas.PackOptions()
     pack.resolution = int(size)
     pack.padding = int(padding_px)
     pack.bilinear = True
     pack.blockAlign = True  # charts on 4x4 blocks: packs ~1.5x faster, and tighter
-    atlas.generate(xatlas.ChartOptions(), pack)
+    atlas.generate(charts, pack)
     if atlas.atlas_count != 1:  # texels_per_unit 0 + a resolution: xatlas fits one atlas
         raise RuntimeError(f"xatlas packed {atlas.atlas_count} atlases, expected one")
     vmapping, indices, uvs = atlas[0]

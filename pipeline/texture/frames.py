@@ -12,6 +12,13 @@ Its weight is ``sharpness x cos x (f / depth)^2``: the frame's relative sharpnes
 the area a unit of surface covers in the image, so close, frontal, sharp views win.
 The ``blend_views`` heaviest views of each texel are kept while streaming through the
 views (memory ~ texels x blend_views) and averaged with their weights.
+
+Several videos (``balance_videos``): each video's best views are blended on their own,
+then the videos' colours are averaged, each weighted by how many of its frames see the
+texel. The object was turned over between the videos, so its faces meet the room's
+light differently in each: the best views of one video alone give a face the colour
+it had in that video only (the demo's upright frames lost 1.1 dB that way); the mean
+over the placements is the colour closest to every frame that sees it.
 """
 
 from __future__ import annotations
@@ -38,6 +45,7 @@ class FramesBakeConfig:
     min_cos: float = 0.2
     mask_erode_px: int = 2
     visibility_tol_m: float = 0.001
+    balance_videos: bool = True
 
 
 @dataclass
@@ -124,19 +132,44 @@ def bake_frames(
     cfg: FramesBakeConfig = FramesBakeConfig(),
     progress: bool = True,
 ) -> FramesBake:
-    n, k = len(surface.points), cfg.blend_views
-    best_w = np.zeros((k, n), np.float64)
-    best_c = np.zeros((k, n, 3), np.float32)
-    seen = np.zeros(n, np.int64)
     vis = _Visibility(vertices, faces)
     # outward normals: face normals of a CCW mesh; flip them for an inward-wound one
     outward = 1.0 if signed_volume(vertices, faces) >= 0 else -1.0
     sharp = np.array([frame_sharpness(v.image, v.mask) for v in views])
     rel = np.clip(sharp / max(float(np.median(sharp)), 1e-12), 0.05, 1.0) if len(views) else sharp
+    videos = sorted({v.video for v in views}) if cfg.balance_videos else [None]
+    bar = tqdm(total=len(views), desc="texture: frames", disable=None if progress else True,
+               file=sys.stderr)  # fmt: skip
+    parts = []
+    for video in videos:
+        group = [(v, s) for v, s in zip(views, rel, strict=True) if video in (None, v.video)]
+        parts.append(_best_views(surface, group, vis, cfg, outward, bar))
+    bar.close()
+    return combine_videos(parts)
+
+
+def combine_videos(parts: list[FramesBake]) -> FramesBake:
+    """Per-video bakes -> one: colours weighted by the views that saw the texel."""
+    if len(parts) == 1:
+        return parts[0]
+    w = np.stack([np.where(p.weight > 0, p.seen_by, 0) for p in parts]).astype(np.float64)
+    colors = np.einsum("vn,vnc->nc", w, np.stack([p.colors for p in parts]))
+    colors /= np.maximum(w.sum(0), 1e-300)[:, None]
+    return FramesBake(colors.astype(np.float32), sum(p.weight for p in parts),
+                      sum(p.n_views for p in parts), sum(p.seen_by for p in parts))  # fmt: skip
+
+
+def _best_views(
+    surface: TexelSurface, views: list[tuple[TrainView, float]], vis: _Visibility,
+    cfg: FramesBakeConfig, outward: float, bar,
+) -> FramesBake:  # fmt: skip
+    """The ``blend_views`` heaviest views of each texel among (view, sharpness), blended."""
+    n, k = len(surface.points), cfg.blend_views
+    best_w = np.zeros((k, n), np.float64)
+    best_c = np.zeros((k, n, 3), np.float32)
+    seen = np.zeros(n, np.int64)
     kernel = np.ones((2 * cfg.mask_erode_px + 1,) * 2, np.uint8)
-    bar = tqdm(list(zip(views, rel, strict=True)), desc="texture: frames",
-               disable=None if progress else True, file=sys.stderr)
-    for view, s in bar:
+    for view, s in views:
         mask = view.mask
         if mask is not None and cfg.mask_erode_px:
             mask = cv2.erode(mask.astype(np.uint8), kernel) > 0
@@ -148,6 +181,7 @@ def bake_frames(
         better = w > cur[slot, np.arange(len(idx))]
         best_w[slot[better], idx[better]] = w[better]
         best_c[slot[better], idx[better]] = rgb[better]
+        bar.update(1)
     wsum = best_w.sum(0)
     colors = np.einsum("kn,knc->nc", best_w, best_c) / np.maximum(wsum, 1e-300)[:, None]
     return FramesBake(colors.astype(np.float32), wsum, (best_w > 0).sum(0), seen)
