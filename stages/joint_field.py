@@ -110,8 +110,11 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     cfg_dict = config_dict(cfg)
     warm = warm_start_state(Path(inputs["fields"]), reg.reference, cfg_dict) if field.warm_start \
         else None  # fmt: skip
-    # The reference's table clip would cut the bottom the other videos see.
-    joint_bounds = bounds_params.model_copy(update={"clip_table": False})
+    # The object stands on the reference video's table, so it ends there in every video's
+    # frames too (bounds.clip_table): unclipped, the joint field closed the HOPE soup
+    # can's recessed bottom with a dome 4.5 mm below the table. What the other videos see
+    # of the bottom lies on or above it, up to the registration's error.
+    joint_bounds = bounds_params
     bounds = object_bounds(
         [v.mask for v in views], [v.intrinsics for v in views],
         np.stack([v.cam_from_world for v in views]), joint_bounds, board_frame=True,

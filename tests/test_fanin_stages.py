@@ -102,15 +102,16 @@ def test_joint_mesh_is_the_whole_object_in_metres(fan):
     accuracy = distances_to_mesh(verts, truth.vertices, truth.triangles)
     # quick preset at 320 x 240 (1000 steps gave 0.6 mm each way, 400 steps 1.3 mm)
     assert accuracy.mean() < 0.0015 and completeness.mean() < 0.0015
-    # both placements together: the bottom, never seen upright, is there (no table
-    # clip: alone, the upright video's hull reaches ~2.5 cm below the table)
+    # both placements together: the bottom, never seen upright, is there
     bottom = pts[:, 2] < 1e-4
     assert bottom.sum() > 1000 and (completeness[bottom] < 0.002).mean() > 0.85
     m = read_json(mesh_out["metrics"])
     assert m["closed"] and colors is not None
     state, info = read_field(out["field"])
     assert info["reference"] == "upright" and set(info["views_per_video"]) == set(VIDEOS)
-    assert state["keep_plane_unit"] is None
+    # the object stands on the reference table: the joint field ends there too
+    assert state["keep_plane_unit"] is not None
+    assert verts[:, 2].min() > -1e-5, verts[:, 2].min()
 
 
 def test_coverage_and_dimensions(fan):

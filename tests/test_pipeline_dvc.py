@@ -185,6 +185,36 @@ def test_registration_finds_the_flip(project, repro):
     assert refined["videos"]["flipped"]["refinement"]["rotation_deg"] == 0
 
 
+def test_manual_points_on_the_reconstructed_meshes_agree_with_auto(project, repro, tmp_path):
+    """The manual path on the fields' own partial meshes: four box corners clicked ~2 mm
+    off in each video's board frame; ICP from there lands where the automatic search did."""
+    gt = read_ground_truth(project / "data/capture/ground_truth.json")
+    corners = np.array([[0, 0, 0], [0.07, 0, 0.11], [0.07, 0.05, 0], [0, 0.05, 0.11]])
+    corners = corners - [0.035, 0.025, 0]  # the demo box, centred in x, y
+    rng = np.random.default_rng(1)
+    clicked = {v: transform_points(gt.videos[v].world_from_object, corners)
+               + rng.normal(0, 0.002, (4, 3)) for v in VIDEOS}  # fmt: skip
+    params = yaml.safe_load((project / "params.yaml").read_text())
+    params["register"]["points"] = {"flipped": [
+        {"ref": a.tolist(), "video": b.tolist()}
+        for a, b in zip(clicked["upright"], clicked["flipped"], strict=True)]}  # fmt: skip
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    out = tmp_path / "transforms.json"
+    _sh(project, sys.executable, "-m", "stages.register", "--params", str(tmp_path / "params.yaml"),
+        "--in-partial", "data/partial", "--in-masks", "data/masks", "--in-frames", "data/frames",
+        "--in-sfm", "data/sfm", "--in-markers", "data/markers",
+        "--in-scale", "data/fused/scale.json", "--out-register", str(out),
+        "--out-metrics", str(tmp_path / "metrics.json"))  # fmt: skip
+    manual = read_json(out)["videos"]["flipped"]
+    auto = read_json(project / "data/register/transforms.json")["videos"]["flipped"]
+    assert manual["method"] == "manual" and auto["method"] == "auto"
+    got, ref = np.asarray(manual["ref_from_video"]), np.asarray(auto["ref_from_video"])
+    pts = gt.object_mesh("flipped").vertices
+    rms_mm = 1e3 * np.sqrt(((transform_points(got, pts) - transform_points(ref, pts)) ** 2)
+                           .sum(1).mean())  # fmt: skip
+    assert rotation_angle_deg(got[:3, :3] @ ref[:3, :3].T) <= 0.5 and rms_mm <= 1.0, rms_mm
+
+
 def test_final_mesh_is_complete_metric_and_closed(project, repro):
     from pipeline.io.field import read_ply
     from pipeline.render.compare import distances_to_mesh, surface_samples
