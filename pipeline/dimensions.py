@@ -7,6 +7,8 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from pipeline.geometry import triangle_areas
+
 DIRECTIONS = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0),
               "top (+z)": (0, 0, 1), "bottom (-z)": (0, 0, -1)}  # fmt: skip
 
@@ -43,12 +45,6 @@ def object_dimensions(vertices_m: np.ndarray, rel_sigma: float, voxel_m: float =
                      "rotation": np.asarray(obb.R).tolist()},  # fmt: skip
         "scale_rel_sigma": float(rel_sigma),
     }
-
-
-def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    v = np.asarray(vertices, float)
-    return 0.5 * np.linalg.norm(np.cross(v[faces[:, 1]] - v[faces[:, 0]],
-                                         v[faces[:, 2]] - v[faces[:, 0]]), axis=1)  # fmt: skip
 
 
 def coverage_report(

@@ -110,3 +110,10 @@ def camera_centers(cam_from_world: np.ndarray) -> np.ndarray:
     r = cam_from_world[:, :3, :3]
     t = cam_from_world[:, :3, 3]
     return -np.einsum("nji,nj->ni", r, t)
+
+
+def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area of each triangle [F] of a mesh (vertices [V, 3], faces [F, 3])."""
+    v, f = np.asarray(vertices, float), np.asarray(faces, np.int64)
+    return 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]),
+                                axis=1)  # fmt: skip

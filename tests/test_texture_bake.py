@@ -15,7 +15,7 @@ import trimesh
 
 from pipeline.field.analytic import SphereField, position_color, view_color
 from pipeline.field.extract import extract_mesh
-from pipeline.geometry import make_transform, transform_points
+from pipeline.geometry import make_transform, transform_points, triangle_areas
 from pipeline.io.export import write_textured
 from pipeline.mesh.decimate import decimate
 from pipeline.synth.render import lookup, rgba8
@@ -72,7 +72,7 @@ def test_charts_stay_under_the_area_limit(baked, frac):
     atlas = unwrap(dec.vertices_m, dec.faces, SIZE, padding_px=4, max_chart_frac=frac)
     np.testing.assert_array_equal(atlas.vmapping[atlas.faces], dec.faces)
     v, f = dec.vertices_m, dec.faces
-    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    area = triangle_areas(v, f)
     _, face_chart = _chart_area_fracs(atlas)
     per_chart = np.bincount(face_chart, weights=area) / area.sum()
     per_chart = per_chart[per_chart > 0]

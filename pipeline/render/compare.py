@@ -20,6 +20,7 @@ import numpy as np
 import open3d as o3d
 
 from pipeline.cameras import Intrinsics
+from pipeline.geometry import triangle_areas
 from pipeline.hull import project
 from pipeline.synth.render import AMBIENT, DIFFUSE, LIGHT_DIR, lookup, rgba8
 from pipeline.synth.scene import TexturedMesh
@@ -49,9 +50,7 @@ def surface_samples(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(points [n, 3], face index [n]) uniformly by area."""
     v, f = np.asarray(vertices, float), np.asarray(faces, np.int64)
-    area = 0.5 * np.linalg.norm(
-        np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1
-    )
+    area = triangle_areas(v, f)
     rng = np.random.default_rng(seed)
     tri = rng.choice(len(f), size=n, p=area / area.sum())
     r1, r2 = rng.random(n), rng.random(n)

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 import xatlas
 
+from pipeline.geometry import triangle_areas
+
 CHUNK_TEXELS = 1 << 22  # candidate texels per vectorised batch (memory bound)
 INSIDE_EPS = 1e-7
 UNWRAP_AREA = 100.0  # surface area the mesh is scaled to for xatlas (see unwrap)
@@ -54,8 +56,7 @@ def unwrap(
     25k-face marching-cubes mesh 6-12 s instead of 2 s, for a fuller atlas (60-70 %)."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
-    area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]],
-                                               v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())  # fmt: skip
+    area = float(triangle_areas(v, f).sum())
     scale = np.sqrt(UNWRAP_AREA / area) if area > 0 else 1.0
     atlas = xatlas.Atlas()
     atlas.add_mesh((v * scale).astype(np.float32), f.astype(np.uint32))
