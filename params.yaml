@@ -72,6 +72,7 @@ mask:
   band_px: 10              # GrabCut decides within this band outside the projected region
   fg_erode_px: 4           # sure object: the strict hull's silhouette eroded by this
   grabcut_iters: 4
+  edge_shrink_px: 1        # geometric: final masks eroded this much (GrabCut keeps mixed edge pixels)
   hull_iterations: 1       # carve -> reproject -> GrabCut rounds after the first
   hull_miss_frac: 0.1      # share of the views a hull voxel may fall outside of
   plane_cue: true          # table pixels by plane parallax (board frame only)

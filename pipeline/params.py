@@ -135,6 +135,9 @@ class MaskParams(Section):
     band_px: int = Field(10, ge=1, description="uncertain band outside the projected region")
     fg_erode_px: int = Field(4, ge=0, description="sure object: projection eroded by this much")
     grabcut_iters: int = Field(4, ge=1)
+    edge_shrink_px: int = Field(1, ge=0, description="geometric: final masks eroded by this "
+                                "much; GrabCut keeps the frames' mixed edge pixels (+0.55 px "
+                                "on the demo, -0.34 px after one)")  # fmt: skip
     hull_iterations: int = Field(1, ge=0, description="carve -> reproject -> GrabCut rounds")
     hull_miss_frac: float = Field(0.1, ge=0, lt=0.5, description="views a voxel may fall out of")
     plane_cue: bool = Field(True, description="table pixels by plane parallax (needs the board)")

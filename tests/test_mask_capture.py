@@ -91,6 +91,22 @@ def test_geometric_masks_match_ground_truth(demo, geometric, video):
     assert ious.mean() >= 0.95 and ious.min() >= 0.85, np.round(ious, 3)
 
 
+def test_geometric_masks_have_no_outward_edge_bias(demo, geometric):
+    """(area - true area) / true perimeter: +0.55 px before mask.edge_shrink_px (GrabCut
+    keeps the frames' mixed edge pixels), which made the fields' box edges flare."""
+    gt = read_ground_truth(REPO / "data/capture/ground_truth.json").videos["upright"]
+    index = {f["name"]: f["source_index"] for f in read_frames(demo[1]["upright"]["frames"])[1]}
+    _, masks = read_masks(geometric["upright"]["masks"])
+    bias = []
+    for name, m in masks.items():
+        true = gt.mask(index[name])
+        contours, _ = cv2.findContours(true.astype(np.uint8), cv2.RETR_EXTERNAL,
+                                       cv2.CHAIN_APPROX_NONE)  # fmt: skip
+        perimeter = sum(cv2.arcLength(c, True) for c in contours)
+        bias.append((int(m.sum()) - int(true.sum())) / perimeter)
+    assert abs(float(np.mean(bias))) < 0.45, np.mean(bias)
+
+
 def test_outputs_follow_the_interface(demo, geometric):
     _, inputs = demo
     masks_dir = geometric["upright"]["masks"]

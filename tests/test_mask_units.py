@@ -309,3 +309,16 @@ def test_sam2_propagates_a_box_when_installed():
         truth.append(m > 0)
     masks = segment_sam2(images, 0, (55, 75, 145, 165), p)
     assert min(iou(m, t) for m, t in zip(masks, truth, strict=True)) > 0.8
+
+
+def test_shrink_edges_takes_one_pixel_off_every_side():
+    from pipeline.mask import shrink_edges
+
+    m = np.zeros((40, 50), bool)
+    m[10:30, 5:45] = True
+    one = shrink_edges(m, 1)
+    expect = np.zeros_like(m)
+    expect[11:29, 6:44] = True
+    np.testing.assert_array_equal(one, expect)
+    np.testing.assert_array_equal(shrink_edges(m, 0), m)
+    assert shrink_edges(m, 2).sum() == 16 * 36

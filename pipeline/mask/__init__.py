@@ -20,6 +20,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from pipeline.errors import InputError
@@ -143,6 +144,18 @@ def _sam2(views, p, points, table, box: MaskBox | None) -> tuple[list[np.ndarray
     return masks, prompt
 
 
+def shrink_edges(mask: np.ndarray, px: int) -> np.ndarray:
+    """The mask eroded by ``px`` (4-neighbour steps). GrabCut labels the frames' mixed
+    pixels at the object's edge as object: the demo's geometric masks were 0.55 px larger
+    than the exact ones ((area - true area) / true perimeter), -0.34 px after one step.
+    The fields fit the masks, so the box's edges (its silhouettes) flared: one step took
+    the default joint field's extents from +4.3 / +2.8 / +1.5 mm to +1.9 / +1.6 / +1.1."""
+    if px <= 0 or not mask.any():
+        return mask
+    kernel = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    return cv2.erode(mask.astype(np.uint8), kernel, iterations=px) > 0
+
+
 def segment_video(
     views: list[View],
     p: MaskParams,
@@ -162,6 +175,8 @@ def segment_video(
         res = _geometric(views, p, points, table) if p.method == "geometric" else _box(
             views, p, points, table, box)  # fmt: skip
         masks, agreement, rounds = res.masks, res.agreement, res.rounds
+        if p.method == "geometric":
+            masks = [shrink_edges(m, p.edge_shrink_px) for m in masks]
         if box is not None and p.method == "box":
             prompt = {"frame": box.frame, "box_px": list(box.box_px), "source": "user"}
     names = [v.name for v in views]
