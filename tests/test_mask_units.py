@@ -322,3 +322,6 @@ def test_shrink_edges_takes_one_pixel_off_every_side():
     np.testing.assert_array_equal(one, expect)
     np.testing.assert_array_equal(shrink_edges(m, 0), m)
     assert shrink_edges(m, 2).sum() == 16 * 36
+    cut = np.zeros((40, 50), bool)
+    cut[10:30, :20] = True  # the object leaves the frame on the left
+    assert shrink_edges(cut, 1)[11:29, 0].all()  # it still touches the border there

@@ -149,7 +149,9 @@ def shrink_edges(mask: np.ndarray, px: int) -> np.ndarray:
     pixels at the object's edge as object: the demo's geometric masks were 0.55 px larger
     than the exact ones ((area - true area) / true perimeter), -0.34 px after one step.
     The fields fit the masks, so the box's edges (its silhouettes) flared: one step took
-    the default joint field's extents from +4.3 / +2.8 / +1.5 mm to +1.9 / +1.6 / +1.1."""
+    the default joint field's extents from +4.3 / +2.8 / +1.5 mm to +1.9 / +1.6 / +1.1.
+    Not ``views.erode``: that one erodes at the image border too, and the out-of-view
+    flags need a mask the border cuts to still touch it."""
     if px <= 0 or not mask.any():
         return mask
     kernel = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
