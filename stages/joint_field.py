@@ -114,15 +114,14 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     # frames too (bounds.clip_table): unclipped, the joint field closed the HOPE soup
     # can's recessed bottom with a dome 4.5 mm below the table. What the other videos see
     # of the bottom lies on or above it, up to the registration's error.
-    joint_bounds = bounds_params
     bounds = object_bounds(
         [v.mask for v in views], [v.intrinsics for v in views],
-        np.stack([v.cam_from_world for v in views]), joint_bounds, board_frame=True,
+        np.stack([v.cam_from_world for v in views]), bounds_params, board_frame=True,
         occupancy_resolution=cfg.occupancy_resolution,
         unit_from_world=None if warm is None else np.asarray(warm[1]["unit_from_world"], float),
     )  # fmt: skip
     work = Path(inputs.get("work") or DEFAULT_WORK)
-    key = cache_key(views, field, joint_bounds)
+    key = cache_key(views, field, bounds_params)
     resume = open_work(work, key)
     t_train = time.perf_counter()
     result = train_field(

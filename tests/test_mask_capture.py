@@ -62,12 +62,17 @@ def run_mask(inputs: dict, out: Path, video: str, p: MaskParams, box: MaskBox | 
     return outputs
 
 
-def scores(gt_path: Path, inputs: dict, masks_dir: Path, video: str) -> np.ndarray:
-    """IoU of every usable mask with the ground truth of its video frame."""
+def with_truth(gt_path: Path, inputs: dict, masks_dir: Path, video: str) -> list:
+    """(mask, ground-truth mask of its video frame) for every usable mask."""
     gt = read_ground_truth(gt_path).videos[video]
     index = {f["name"]: f["source_index"] for f in read_frames(inputs["frames"])[1]}
     _, masks = read_masks(masks_dir)
-    return np.array([iou(m, gt.mask(index[n])) for n, m in masks.items()])
+    return [(m, gt.mask(index[n])) for n, m in masks.items()]
+
+
+def scores(gt_path: Path, inputs: dict, masks_dir: Path, video: str) -> np.ndarray:
+    """IoU of every usable mask with the ground truth of its video frame."""
+    return np.array([iou(m, t) for m, t in with_truth(gt_path, inputs, masks_dir, video)])
 
 
 @pytest.fixture(scope="module")
@@ -94,12 +99,9 @@ def test_geometric_masks_match_ground_truth(demo, geometric, video):
 def test_geometric_masks_have_no_outward_edge_bias(demo, geometric):
     """(area - true area) / true perimeter: +0.55 px before mask.edge_shrink_px (GrabCut
     keeps the frames' mixed edge pixels), which made the fields' box edges flare."""
-    gt = read_ground_truth(REPO / "data/capture/ground_truth.json").videos["upright"]
-    index = {f["name"]: f["source_index"] for f in read_frames(demo[1]["upright"]["frames"])[1]}
-    _, masks = read_masks(geometric["upright"]["masks"])
     bias = []
-    for name, m in masks.items():
-        true = gt.mask(index[name])
+    for m, true in with_truth(REPO / "data/capture/ground_truth.json", demo[1]["upright"],
+                              geometric["upright"]["masks"], "upright"):  # fmt: skip
         contours, _ = cv2.findContours(true.astype(np.uint8), cv2.RETR_EXTERNAL,
                                        cv2.CHAIN_APPROX_NONE)  # fmt: skip
         perimeter = sum(cv2.arcLength(c, True) for c in contours)
