@@ -401,6 +401,14 @@ class RegisterParams(Section):
     silhouette_refine: bool = Field(
         True, description="shift each fit (mm steps) to the best silhouette IoU after ICP"
     )
+    spin_step_deg: float = Field(
+        2.0, ge=0, lt=90, description="about a continuous symmetry axis (a can's), sweep the "
+        "turn at this step for the best print correlation (0: off)"
+    )
+    photo_margin: float = Field(
+        0.03, ge=0, description="a different fit tied on silhouettes whose photo-consistency "
+        "is within this of the best's: an 'ambiguous registration' warning"
+    )
     seed: int = 0
 
     @field_validator("points")

@@ -79,7 +79,7 @@ def entry(result: PairResult, sigma: float, p: RegisterParams) -> dict:
             f"register.max_scale_disagreement {p.max_scale_disagreement}): one of the boards "
             "was measured wrong (check marker.board.square_m, the printout's scale) or the "
             "registration is wrong", video=video)  # fmt: skip
-    warnings = []
+    warnings = list(result.warnings)
     if sigma > 0 and off > 3 * sigma:
         warnings.append(f"scale ratio {result.scale_ratio:.5f} is {off / sigma:.1f} sigma from 1 "
                         f"(sigma {100 * sigma:.3f} %)")  # fmt: skip

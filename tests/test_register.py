@@ -260,3 +260,31 @@ def test_symmetric_twins_are_told_apart_by_the_print(run):
     # outside the tie, the silhouettes decide whatever the print says
     hyps[1].iou_mean = hyps[0].iou_mean + 0.05
     assert choose(hyps, iou_tie=0.02)[0].label == "h1"
+
+
+def _turned(deg: float) -> np.ndarray:
+    from pipeline.geometry import rotation_from_axis_angle
+
+    return make_transform(rotation_from_axis_angle(np.array([1.0, 0, 0]), np.radians(deg)),
+                          np.zeros(3))  # fmt: skip
+
+
+def test_a_near_tie_on_the_print_is_a_warning():
+    from pipeline.register.pair import Hypothesis, ambiguity, choose
+
+    def hyps(photos):  # distinct fits (the upside-down twins) that tie on the silhouettes
+        fits = [Hypothesis(f"h{i}", _turned(180.0 * i), 0.7, 1e-3, 0.94, 0.94, 0.94, 0.88,
+                           None, ph) for i, ph in enumerate(photos)]  # fmt: skip
+        return choose(fits, 0.02)
+
+    # the HOPE soup can's fits as measured before the spin (twins) and after (spin.py)
+    warning = ambiguity(hyps([0.095, 0.072]), 0.02, P.photo_margin)
+    assert warning is not None and "'h0'" in warning and "'h1'" in warning
+    assert ambiguity(hyps([0.259, 0.120]), 0.02, P.photo_margin) is None
+    # the same fit twice is no ambiguity, nor a fit the silhouettes rule out
+    same = hyps([0.095, 0.072])
+    same[1].ref_from_video = same[0].ref_from_video
+    assert ambiguity(same, 0.02, P.photo_margin) is None
+    apart = hyps([0.095, 0.072])
+    apart[1].iou_mean = 0.90
+    assert ambiguity(apart, 0.02, P.photo_margin) is None

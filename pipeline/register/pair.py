@@ -2,6 +2,7 @@
 
     hypotheses (RANSAC on FPFH features at several voxel sizes and seeds, or the user's point
     pairs) -> point-to-plane ICP -> + the 180 deg turns about the principal axes (auto) -> ICP
+    -> about a continuous symmetry axis (a can's), the turn told by the print (spin.py)
     -> the translation refined on the silhouettes (``silhouette_refine``)
     -> every one scored by silhouette IoU in both videos' frames -> the best mean IoU (ties
     within ``iou_tie``: the best colour agreement, then ICP fitness) -> below ``min_iou`` an
@@ -11,7 +12,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -21,11 +22,13 @@ from pipeline.register.align import (
     from_point_pairs,
     icp,
     ransac_hypotheses,
+    same_transform,
     scale_icp,
     symmetry_variants,
     table_contact,
 )
 from pipeline.register.cloud import PartialMesh, preprocess, sample_surface
+from pipeline.register.spin import SurfacePrint, spin_axes, spin_fits
 from pipeline.register.validate import (
     Silhouettes,
     ViewSet,
@@ -75,12 +78,56 @@ class PairResult:
     scale_ratio: float
     points_rms_m: float | None = None  # manual: residual of the picked pairs
     wall_s: float = 0.0
+    warnings: list[str] = field(default_factory=list)
 
 
 def _clouds(side: VideoSide, p, voxel_m: float):
     raw = sample_surface(side.mesh, p.n_points, p.table_cut_m, seed=p.seed)
     fine, _ = preprocess(raw, voxel_m)
     return raw, fine
+
+
+def _unit_normals(cloud) -> np.ndarray | None:
+    if not cloud.has_normals():
+        return None
+    n = np.asarray(cloud.normals)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def _prints(ref: VideoSide, video: VideoSide, sils, clouds, offset_m: float):
+    """Both partial meshes' prints: from their own frames where both have images, else
+    from their colours (None where a side has neither)."""
+    sides = (ref, video)
+    if all(s.photo_views is not None and s.photo_views.images for s in sides) and all(
+        c.has_normals() for c in clouds
+    ):
+        return [SurfacePrint.from_frames(sil, np.asarray(c.points), _unit_normals(c),
+                                         s.photo_views, offset_m)
+                for s, sil, c in zip(sides, sils, clouds, strict=True)]  # fmt: skip
+    return [SurfacePrint.from_colors(np.asarray(c.points),
+                                     np.asarray(c.colors) if c.has_colors() else None)
+            for c in clouds]  # fmt: skip
+
+
+def ambiguity(hyps: list[Hypothesis], iou_tie: float, margin: float) -> str | None:
+    """A warning when the best fit's print barely beats a different fit that ties with it on
+    the silhouettes (e.g. a plain can and its upside-down twin): the merge may be wrong."""
+    best = hyps[0]
+    if best.photo_corr is None:
+        return None
+    for h in hyps[1:]:
+        if h.iou_mean < best.iou_mean - iou_tie or h.photo_corr is None:
+            continue
+        if same_transform(h.ref_from_video, best.ref_from_video, 5.0, 0.005):
+            continue
+        if best.photo_corr - h.photo_corr < margin:
+            return (f"ambiguous registration: {h.label!r} ties with the chosen {best.label!r} on "
+                    f"the silhouettes (IoU {h.iou_mean:.3f} vs {best.iou_mean:.3f}) and nearly "
+                    f"on the print (photo-consistency {h.photo_corr:.3f} vs "
+                    f"{best.photo_corr:.3f}, register.photo_margin {margin}); check the "
+                    "merged mesh, or give point pairs in register.points")  # fmt: skip
+        return None
+    return None
 
 
 def choose(hyps: list[Hypothesis], iou_tie: float) -> list[Hypothesis]:
@@ -141,12 +188,15 @@ def register_pair(
         refined = dedupe(refined + refine(turned), key=lambda r: r[1])
 
     sil_ref, sil_vid = Silhouettes(ref.mesh), Silhouettes(video.mesh)
+    if not points and p.spin_step_deg > 0:
+        axes = spin_axes(ref_fine, fine_voxel, p.seed)
+        prints = _prints(ref, video, (sil_ref, sil_vid), (ref_fine, vid_fine), 0.5 * fine_voxel)
+        if axes and all(q is not None for q in prints):
+            refined = spin_fits(refined, axes, *prints, p.spin_step_deg, fine_voxel)
     vid_pts, ref_pts = np.asarray(vid_fine.points), np.asarray(ref_fine.points)
     vid_rgb = np.asarray(vid_fine.colors) if vid_fine.has_colors() else None
     ref_rgb = np.asarray(ref_fine.colors) if ref_fine.has_colors() else None
-    ref_n = np.asarray(ref_fine.normals) if ref_fine.has_normals() else None
-    if ref_n is not None:  # outward: the sampled triangle normals point out (cloud.py)
-        ref_n = ref_n / np.maximum(np.linalg.norm(ref_n, axis=1, keepdims=True), 1e-12)
+    ref_n = _unit_normals(ref_fine)  # outward: the sampled triangle normals point out
     hyps = []
     for label, t, fitness, rmse in refined:
         # refine only fits that could pass: a wrong object's dozen fits need not cost seconds
@@ -166,6 +216,7 @@ def register_pair(
                                float(both.mean()), float(both.min()), corr, photo))  # fmt: skip
     hyps = choose(hyps, p.iou_tie)
     best = hyps[0]
+    warn = ambiguity(hyps, p.iou_tie, p.photo_margin)
     if best.iou_mean < p.min_iou:
         how = "the picked points" if points else f"{len(hyps)} hypotheses"
         raise ReconstructionError(
@@ -178,4 +229,4 @@ def register_pair(
         )
     scale = scale_icp(vid_fine, ref_fine, best.ref_from_video, dists[-1], p.icp_max_iterations)
     return PairResult(video.name, "manual" if points else "auto", best, hyps, scale, points_rms,
-                      time.perf_counter() - t0)  # fmt: skip
+                      time.perf_counter() - t0, [warn] if warn else [])  # fmt: skip
