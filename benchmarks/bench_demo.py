@@ -1,17 +1,18 @@
 """End-to-end time of `dvc repro` on a capture, per stage, with the final mesh's figures.
 
     python benchmarks/bench_demo.py --variant default       # the committed params (~16 min)
-    python benchmarks/bench_demo.py --variant quick         # quick joint field (~8 min)
+    python benchmarks/bench_demo.py --variant quick         # the quick preview (~5 min)
     python benchmarks/bench_demo.py --variant quick --capture /tmp/soup_capture
 
 A copy of the project (pyproject, dvc.yaml, params.yaml, pipeline/, stages/, the
 capture) in a temporary git repository runs `dvc repro` from nothing: frames, SfM,
 markers, masks, per-video fields, registration, the joint field, mesh, decimation,
 texture, evaluation and report. Stage times come from the moments DVC starts each stage
-(streamed output). ``quick`` = the joint field's quick preset and a 1024 px texture,
-everything else as committed. ``--capture``: another capture folder (``neuralmeshing
-synth`` layout with ``ground_truth.json``), e.g. a HOPE scan; its video ids replace
-params.yaml's. Writes benchmarks/results/demo_<variant>[_<capture>].json.
+(streamed output). ``quick`` = the preview: per-video fields at 1000 steps, the joint
+field's quick preset, marching cubes at 192, a 1024 px texture; everything else as
+committed. ``--capture``: another capture folder (``neuralmeshing synth`` layout
+with ``ground_truth.json``), e.g. a HOPE scan; its video ids replace params.yaml's.
+Writes benchmarks/results/demo_<variant>[_<capture>].json.
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ COPY = ["pyproject.toml", "dvc.yaml", "params.yaml", "pipeline", "stages", ".dvc
         ".dvcignore", ".gitignore"]  # fmt: skip
 VARIANTS = {
     "default": {},
-    "quick": {"joint_field": {"preset": "quick"}, "texture": {"size": 1024}},
+    "quick": {"field": {"steps": 1000}, "joint_field": {"preset": "quick"},
+              "mesh": {"resolution": 192}, "texture": {"size": 1024}},  # fmt: skip
 }
 
 
