@@ -169,6 +169,17 @@ TINY = {"capture": {"width_px": 160, "height_px": 120, "fps": 2.0, "duration_s":
         "torch_threads": 1}  # fmt: skip
 
 
+def test_train_sdf_gives_the_joint_field_stage_every_output(tmp_path):
+    # the joint_field stage gained an output (its refined registration) and the bench
+    # stage, run only by the slow test below, failed with a KeyError
+    from benchmarks.stages.train_sdf import joint_outputs
+    from stages import joint_field
+
+    outs = joint_outputs(tmp_path)
+    assert set(outs) == set(joint_field.OUTPUTS)
+    assert all(tmp_path in Path(v).parents for v in outs.values())
+
+
 @pytest.mark.slow
 def test_dvc_repro_of_a_tiny_variant_writes_the_table(tmp_path):
     dvc = Path(sys.executable).with_name("dvc")

@@ -98,7 +98,8 @@ def test_spin_finds_the_turn_and_agrees_with_the_slow_photo_sweep(capture):
         for sil, c, s in ((sil_ref, ref_cloud, ref), (sil_vid, vid_cloud, vid))
     )
     start = axis.turn(40.0) @ truth  # the can 40 deg off about its own axis
-    turned, angle, corr = spin(ref_print, vid_print, start, axis, P.spin_step_deg, voxel)
+    turned, angle, slide, corr = spin(ref_print, vid_print, start, axis, P.spin_step_deg,
+                                      voxel)  # fmt: skip
     assert rot_err(turned, truth) < 1.0
     assert abs(angle + 40.0) < 1.0
     # the slow reference: photo-consistency of the frames at the reference's points

@@ -6,7 +6,8 @@
 The pipeline's `joint_field` stage as is (stages/joint_field.py) on both placements with
 the ground-truth registration, ``variants.<variant>.field`` settings, no warm start
 (the hull of both videos is the start). Writes ``field/`` (read_field format),
-``log.csv`` and ``metrics.json``; checkpoints go to benchmarks/data/work/NAME/sdf.
+``log.csv``, ``metrics.json`` and ``register.json``; checkpoints go to
+benchmarks/data/work/NAME/sdf.
 """
 
 from __future__ import annotations
@@ -33,10 +34,15 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path]) -> Non
     fields = work / "no_fields"  # no per-video fields: no warm start
     fields.mkdir(parents=True, exist_ok=True)
     ins = fan_in_inputs(inputs["capture"]) | {"fields": fields, "work": work}
-    joint_stage.main(
-        {"joint_field": bench.settings.field, "bounds": BoundsParams()}, ins,
-        {"field": out / "field", "log": out / "log.csv", "metrics": out / "metrics.json"},
-    )  # fmt: skip
+    joint_stage.main({"joint_field": bench.settings.field, "bounds": BoundsParams()}, ins,
+                     joint_outputs(out))  # fmt: skip
+
+
+def joint_outputs(out: Path) -> dict[str, Path]:
+    """Every output of the joint_field stage, inside ``out`` (its refined registration of
+    the ground-truth one is informational here)."""
+    return {"field": out / "field", "log": out / "log.csv", "metrics": out / "metrics.json",
+            "register": out / "register.json"}  # fmt: skip
 
 
 if __name__ == "__main__":

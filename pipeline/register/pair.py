@@ -192,7 +192,9 @@ def register_pair(
         axes = spin_axes(ref_fine, fine_voxel, p.seed)
         prints = _prints(ref, video, (sil_ref, sil_vid), (ref_fine, vid_fine), 0.5 * fine_voxel)
         if axes and all(q is not None for q in prints):
-            refined = spin_fits(refined, axes, *prints, p.spin_step_deg, fine_voxel)
+            video_axes = spin_axes(vid_fine, fine_voxel, p.seed)
+            refined = spin_fits(refined, axes, video_axes, *prints, p.spin_step_deg,
+                                fine_voxel)  # fmt: skip
     vid_pts, ref_pts = np.asarray(vid_fine.points), np.asarray(ref_fine.points)
     vid_rgb = np.asarray(vid_fine.colors) if vid_fine.has_colors() else None
     ref_rgb = np.asarray(ref_fine.colors) if ref_fine.has_colors() else None

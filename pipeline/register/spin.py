@@ -30,6 +30,9 @@ SPIN_TEST_DEG = (20.0, 50.0, 90.0, 135.0)  # a box maps onto itself at 90/180 on
 MAX_TEST_POINTS = 4000
 CANDIDATE_FACTOR = 3.0  # an axis this close to a symmetry one is refined, then tested
 MIN_PRINT_POINTS = 50
+SLIDE_M = 0.005  # the slide along the axis searched with the turn (see spin)
+SLIDE_STEP_M = 0.00125
+COARSE_POINTS = 3000  # of the video's print, for the coarse grid
 LUMA = np.array([0.299, 0.587, 0.114])
 
 
@@ -142,36 +145,90 @@ def print_corr(ref: SurfacePrint, ref_tree: cKDTree, video: SurfacePrint,
 
 
 def spin(ref: SurfacePrint, video: SurfacePrint, ref_from_video: np.ndarray, axis: SpinAxis,
-         step_deg: float, max_dist_m: float) -> tuple[np.ndarray, float, float]:  # fmt: skip
-    """``ref_from_video`` turned about ``axis`` to the best print correlation: every
-    ``step_deg`` round the axis, then quarter steps about the best. Returns (the turned
-    4x4, the turn in degrees, its correlation)."""
+         step_deg: float, max_dist_m: float, slide_m: float = SLIDE_M,
+         slide_step_m: float = SLIDE_STEP_M) -> tuple[np.ndarray, float, float, float]:  # fmt: skip
+    """``ref_from_video`` turned about ``axis`` and slid along it to the best print
+    correlation. The slide: the table contact trusts the lowest point of a partial mesh,
+    and a quick field bulges there by up to ~3 mm, which puts the label as far off (on the
+    HOPE soup can the right turn then scored noise). Every ``step_deg`` round the axis x
+    every ``slide_step_m`` within +-``slide_m`` on a subsample of the video's print, then
+    quarter steps about the best on all of it. Returns (the 4x4, the turn in degrees, the
+    slide in metres, its correlation)."""
     tree = cKDTree(ref.points)
+    rng = np.random.default_rng(0)
+    sub = rng.permutation(len(video.points))[:COARSE_POINTS]
+    coarse_print = SurfacePrint(video.points[sub], video.values[sub])
 
-    def score(a: float) -> float:
-        return print_corr(ref, tree, video, axis.turn(a) @ ref_from_video, max_dist_m)
+    def moved(a: float, h: float) -> np.ndarray:
+        m = axis.turn(a)
+        m[:3, 3] += h * axis.axis
+        return m @ ref_from_video
 
-    coarse = np.arange(0.0, 360.0, step_deg)
-    best = float(coarse[int(np.argmax([score(a) for a in coarse]))])
-    fine = best + np.arange(-4, 5) * step_deg / 4
-    scores = [score(a) for a in fine]
-    angle = float(fine[int(np.argmax(scores))])
+    def best_of(cands, vp: SurfacePrint) -> tuple[tuple[float, float], float]:
+        scores = [print_corr(ref, tree, vp, moved(a, h), max_dist_m) for a, h in cands]
+        k = int(np.argmax(scores))
+        return cands[k], float(scores[k])
+
+    slides = np.arange(-slide_m, slide_m + 1e-9, slide_step_m) if slide_m > 0 else [0.0]
+    (a0, h0), _ = best_of([(a, h) for a in np.arange(0.0, 360.0, step_deg) for h in slides],
+                          coarse_print)  # fmt: skip
+    fine_slides = h0 + np.arange(-2, 3) * slide_step_m / 4 if slide_m > 0 else [0.0]
+    (angle, slide), corr = best_of([(a0 + i * step_deg / 4, h) for i in range(-4, 5)
+                                    for h in fine_slides], video)  # fmt: skip
     angle = (angle + 180.0) % 360.0 - 180.0
-    return axis.turn(angle) @ ref_from_video, angle, float(max(scores))
+    return moved(angle, slide), angle, float(slide), corr
 
 
-def spin_fits(fits: list[tuple], axes: list[SpinAxis], ref: SurfacePrint, video: SurfacePrint,
-              step_deg: float, max_dist_m: float, deg: float = 5.0,
-              metres: float = 0.005) -> list[tuple]:  # fmt: skip
-    """Every fit (label, ref_from_video, *rest) turned to its best print about each axis.
-    Fits that are one another turned about an axis give one sweep (the first of them in
-    the order given: the best fitness first); the others are dropped."""
+SNAP_MAX_DEG = 10.0  # a fit whose axes differ more is not this axis's (left as it is)
+SNAP_MAX_M = 0.01
+
+
+def snap_to_axis(ref_from_video: np.ndarray, video_axis: SpinAxis,
+                 ref_axis: SpinAxis) -> np.ndarray | None:  # fmt: skip
+    """``ref_from_video`` corrected so that the video's symmetry axis lands on the
+    reference's line (a solid of revolution has one axis): the tilt and the offset that
+    ICP leaves on bulging partial meshes, which a turn about the reference axis would
+    carry along (2 mm off the axis, the label no longer correlates: its peak is +-2 deg
+    wide, ~2 mm at a can's radius). The shift along the axis is kept (the table contact
+    set it). None when the axes are further apart than a correction."""
+    r = ref_from_video[:3, :3]
+    d = r @ video_axis.axis
+    a = ref_axis.axis * np.sign(d @ ref_axis.axis)
+    tilt = np.degrees(np.arccos(np.clip(d @ a, -1.0, 1.0)))
+    p = transform_points(ref_from_video, video_axis.centre[None])[0]
+    off = p - ref_axis.centre
+    q = ref_axis.centre + (off @ a) * a  # p's foot on the reference line
+    if tilt > SNAP_MAX_DEG or np.linalg.norm(p - q) > SNAP_MAX_M:
+        return None
+    k = np.cross(d, a)
+    fix = (rotation_from_axis_angle(k / np.linalg.norm(k), np.radians(tilt))
+           if np.linalg.norm(k) > 1e-12 else np.eye(3))  # fmt: skip
+    return make_transform(fix, q - fix @ p) @ ref_from_video
+
+
+def _snapped(t: np.ndarray, video_axes: list[SpinAxis], axis: SpinAxis) -> np.ndarray:
+    for va in video_axes:
+        snapped = snap_to_axis(t, va, axis)
+        if snapped is not None:
+            return snapped
+    return t
+
+
+def spin_fits(fits: list[tuple], axes: list[SpinAxis], video_axes: list[SpinAxis],
+              ref: SurfacePrint, video: SurfacePrint, step_deg: float, max_dist_m: float,
+              deg: float = 5.0, metres: float = 0.005) -> list[tuple]:  # fmt: skip
+    """Every fit (label, ref_from_video, *rest) snapped onto each reference axis (by the
+    video's own symmetry axes, ``video_axes`` in its board frame, where one matches) and
+    turned to its best print about it. Fits that are one another turned about an axis
+    give one sweep (the first of them in the order given: the best fitness first); the
+    others are dropped."""
     for axis in axes:
         out: list[tuple] = []
         for label, t, *rest in fits:
+            t = _snapped(t, video_axes, axis)
             if any(axis.relates(t, o[1], deg, metres) for o in out):
                 continue  # the same fit but for the turn: already swept
-            turned, angle, _ = spin(ref, video, t, axis, step_deg, max_dist_m)
-            out.append((f"{label} spun {angle:+.1f}deg", turned, *rest))
+            turned, angle, slide, _ = spin(ref, video, t, axis, step_deg, max_dist_m)
+            out.append((f"{label} spun {angle:+.1f}deg {1e3 * slide:+.1f}mm", turned, *rest))
         fits = out
     return fits
