@@ -137,3 +137,32 @@ def test_spin_axis_turn_is_a_rotation_about_the_line():
     assert a.relates(np.eye(4), t, 1.0, 1e-6)
     assert not a.relates(np.eye(4), SpinAxis(np.array([1.0, 0, 0]), a.centre).turn(90.0),
                          1.0, 1e-6)  # fmt: skip
+
+
+def test_spin_fits_undo_a_tilt_an_offset_a_slide_and_a_turn(capture):
+    # what ICP and the table contact leave on bulging partial meshes: the can's axis 1.5 deg
+    # tilted and 1.5 mm off, 3 mm too high, turned 40 deg
+    from pipeline.geometry import make_transform, rotation_from_axis_angle
+    from pipeline.register.pair import _prints
+    from pipeline.register.spin import spin_fits
+
+    ref, vid = side(capture, "upright", False, True), side(capture, "flipped", False, True)
+    truth = capture[1]
+    ref_cloud, voxel = fine_cloud(ref.mesh)
+    vid_cloud, _ = fine_cloud(vid.mesh)
+    axis = spin_axes(ref_cloud, voxel)[0]
+    video_axes = spin_axes(vid_cloud, voxel)
+    tilt = rotation_from_axis_angle(np.array([1.0, 0, 0]), np.radians(1.5))
+    off = make_transform(tilt, axis.centre - tilt @ axis.centre + [0.0015, 0, 0.003])
+    start = off @ axis.turn(40.0) @ truth
+    sils = (Silhouettes(ref.mesh), Silhouettes(vid.mesh))
+    prints = _prints(ref, vid, sils, (ref_cloud, vid_cloud), 0.5 * voxel)
+    (label, fixed, *_), = spin_fits([("start", start)], [axis], video_axes, *prints,
+                                    P.spin_step_deg, voxel)  # fmt: skip
+    assert "spun" in label
+    assert rot_err(fixed, truth) < 1.0
+    assert surface_err_m(fixed, truth, vid.mesh.vertices) < 0.0015
+    # without the snap and the slide the same start is not recovered
+    (_, plain, *_), = spin_fits([("start", start)], [axis], [], *prints, P.spin_step_deg,
+                                voxel)  # fmt: skip
+    assert surface_err_m(plain, truth, vid.mesh.vertices) > 0.0025
