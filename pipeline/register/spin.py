@@ -5,8 +5,9 @@ every turn about its axis, so FPFH + ICP leave that turn to chance: on the HOPE 
 best of 11 fits was 11 deg off, and the frames' photo-consistency, sharp within +-3 deg of
 the truth, saw noise at all of them and picked the upside-down twin. The label fixes the
 turn. Each video's own frames give its partial mesh a high-passed luminance (its print,
-``SurfacePrint``); the turn about the axis whose prints correlate best wins (``spin``: a
-full sweep, then finer steps about its best).
+``SurfacePrint``); each fit is snapped onto the axis by the video's own one
+(``snap_to_axis``), then the turn about it, with a slide along it, whose prints correlate
+best wins (``spin``: a full sweep, then finer steps about its best).
 """
 
 from __future__ import annotations
