@@ -111,8 +111,9 @@ def test_spin_finds_the_turn_and_agrees_with_the_slow_photo_sweep(capture):
     assert corr > 0.2 and max(photo) > 0.2  # the same print (unrelated ones: ~0)
 
 
-@pytest.mark.parametrize("colors,frames", [(False, True), (True, False)],
-                         ids=["frames' print", "mesh colours"])  # fmt: skip
+@pytest.mark.parametrize("colors,frames", [
+    (False, True), pytest.param(True, False, marks=pytest.mark.slow)],
+    ids=["frames' print", "mesh colours"])  # fmt: skip
 def test_auto_registration_of_a_can_finds_the_flip_and_the_turn(capture, colors, frames):
     ref, vid = side(capture, "upright", colors, frames), side(capture, "flipped", colors, frames)
     truth = capture[1]
@@ -123,6 +124,7 @@ def test_auto_registration_of_a_can_finds_the_flip_and_the_turn(capture, colors,
     assert result.warnings == []
 
 
+@pytest.mark.slow  # the fast tests keep the same check on the spin itself (test below)
 def test_without_the_spin_the_turn_is_left_to_chance(capture):
     ref, vid = side(capture, "upright", False, True), side(capture, "flipped", False, True)
     result = register_pair(ref, vid, P.model_copy(update={"spin_step_deg": 0.0}))
