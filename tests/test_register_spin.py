@@ -8,15 +8,23 @@ the frames' print can fix the turn. Truth: world_from_object(ref) @ inv(world_fr
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
-from pipeline.geometry import rotation_angle_deg, transform_points
+from pipeline.geometry import (
+    make_transform,
+    rotation_angle_deg,
+    rotation_from_axis_angle,
+    transform_points,
+)
 from pipeline.io.capture import load_object
 from pipeline.params import BoardParams, RegisterParams, SynthParams
 from pipeline.register import PartialMesh, VideoSide, ViewSet, register_pair
 from pipeline.register.cloud import preprocess, sample_surface
-from pipeline.register.spin import SpinAxis, SurfacePrint, spin, spin_axes
+from pipeline.register.pair import _prints, _unit_normals
+from pipeline.register.spin import SpinAxis, spin, spin_axes, spin_fits
 from pipeline.register.synthetic import dense_colored
 from pipeline.register.validate import Silhouettes, photo_consistency
 from pipeline.synth.capture import plan_capture, render_video
@@ -82,31 +90,30 @@ def test_spin_axis_of_a_can_and_none_of_a_box(capture):
     assert spin_axes(*fine_cloud(box)) == []
 
 
-def test_spin_finds_the_turn_and_agrees_with_the_slow_photo_sweep(capture):
+@pytest.fixture(scope="module")
+def grey(capture):
+    """Both videos with grey meshes and frames: their fine clouds, the reference's spin
+    axis, silhouettes and prints (as register_pair builds them)."""
     ref, vid = side(capture, "upright", False, True), side(capture, "flipped", False, True)
-    truth = capture[1]
-    ref_cloud, voxel = fine_cloud(ref.mesh)
-    vid_cloud, _ = fine_cloud(vid.mesh)
-    axis = spin_axes(ref_cloud, voxel)[0]
-    sil_ref, sil_vid = Silhouettes(ref.mesh), Silhouettes(vid.mesh)
+    (ref_cloud, voxel), (vid_cloud, _) = fine_cloud(ref.mesh), fine_cloud(vid.mesh)
+    sils = (Silhouettes(ref.mesh), Silhouettes(vid.mesh))
+    prints = _prints(ref, vid, sils, (ref_cloud, vid_cloud), 0.5 * voxel)
+    return SimpleNamespace(ref=ref, vid=vid, truth=capture[1], ref_cloud=ref_cloud,
+                           vid_cloud=vid_cloud, voxel=voxel, sils=sils, prints=prints,
+                           axis=spin_axes(ref_cloud, voxel)[0])  # fmt: skip
 
-    def normals(c):
-        return np.asarray(c.normals) / np.linalg.norm(np.asarray(c.normals), axis=1)[:, None]
 
-    ref_print, vid_print = (
-        SurfacePrint.from_frames(sil, np.asarray(c.points), normals(c), s.photo_views, 0.5 * voxel)
-        for sil, c, s in ((sil_ref, ref_cloud, ref), (sil_vid, vid_cloud, vid))
-    )
-    start = axis.turn(40.0) @ truth  # the can 40 deg off about its own axis
-    turned, angle, slide, corr = spin(ref_print, vid_print, start, axis, P.spin_step_deg,
-                                      voxel)  # fmt: skip
-    assert rot_err(turned, truth) < 1.0
+def test_spin_finds_the_turn_and_agrees_with_the_slow_photo_sweep(grey):
+    g = grey
+    start = g.axis.turn(40.0) @ g.truth  # the can 40 deg off about its own axis
+    turned, angle, slide, corr = spin(*g.prints, start, g.axis, P.spin_step_deg, g.voxel)
+    assert rot_err(turned, g.truth) < 1.0
     assert abs(angle + 40.0) < 1.0
     # the slow reference: photo-consistency of the frames at the reference's points
     sweep = np.arange(-50.0, -29.0, 1.0)
-    photo = [photo_consistency(sil_ref, np.asarray(ref_cloud.points), normals(ref_cloud),
-                               ref.photo_views, vid.photo_views, axis.turn(a) @ start,
-                               0.5 * voxel) for a in sweep]  # fmt: skip
+    pts, normals = np.asarray(g.ref_cloud.points), _unit_normals(g.ref_cloud)
+    photo = [photo_consistency(g.sils[0], pts, normals, g.ref.photo_views, g.vid.photo_views,
+                               g.axis.turn(a) @ start, 0.5 * g.voxel) for a in sweep]  # fmt: skip
     assert abs(sweep[int(np.argmax(photo))] - angle) <= 1.0
     assert corr > 0.2 and max(photo) > 0.2  # the same print (unrelated ones: ~0)
 
@@ -141,30 +148,20 @@ def test_spin_axis_turn_is_a_rotation_about_the_line():
                          1.0, 1e-6)  # fmt: skip
 
 
-def test_spin_fits_undo_a_tilt_an_offset_a_slide_and_a_turn(capture):
+def test_spin_fits_undo_a_tilt_an_offset_a_slide_and_a_turn(grey):
     # what ICP and the table contact leave on bulging partial meshes: the can's axis 1.5 deg
     # tilted and 1.5 mm off, 3 mm too high, turned 40 deg
-    from pipeline.geometry import make_transform, rotation_from_axis_angle
-    from pipeline.register.pair import _prints
-    from pipeline.register.spin import spin_fits
-
-    ref, vid = side(capture, "upright", False, True), side(capture, "flipped", False, True)
-    truth = capture[1]
-    ref_cloud, voxel = fine_cloud(ref.mesh)
-    vid_cloud, _ = fine_cloud(vid.mesh)
-    axis = spin_axes(ref_cloud, voxel)[0]
-    video_axes = spin_axes(vid_cloud, voxel)
+    g = grey
     tilt = rotation_from_axis_angle(np.array([1.0, 0, 0]), np.radians(1.5))
-    off = make_transform(tilt, axis.centre - tilt @ axis.centre + [0.0015, 0, 0.003])
-    start = off @ axis.turn(40.0) @ truth
-    sils = (Silhouettes(ref.mesh), Silhouettes(vid.mesh))
-    prints = _prints(ref, vid, sils, (ref_cloud, vid_cloud), 0.5 * voxel)
-    (label, fixed, *_), = spin_fits([("start", start)], [axis], video_axes, *prints,
-                                    P.spin_step_deg, voxel)  # fmt: skip
+    off = make_transform(tilt, g.axis.centre - tilt @ g.axis.centre + [0.0015, 0, 0.003])
+    start = off @ g.axis.turn(40.0) @ g.truth
+    video_axes = spin_axes(g.vid_cloud, g.voxel)
+    (label, fixed, *_), = spin_fits([("start", start)], [g.axis], video_axes, *g.prints,
+                                    P.spin_step_deg, g.voxel)  # fmt: skip
     assert "spun" in label
-    assert rot_err(fixed, truth) < 1.0
-    assert surface_err_m(fixed, truth, vid.mesh.vertices) < 0.0015
+    assert rot_err(fixed, g.truth) < 1.0
+    assert surface_err_m(fixed, g.truth, g.vid.mesh.vertices) < 0.0015
     # without the snap and the slide the same start is not recovered
-    (_, plain, *_), = spin_fits([("start", start)], [axis], [], *prints, P.spin_step_deg,
-                                voxel)  # fmt: skip
-    assert surface_err_m(plain, truth, vid.mesh.vertices) > 0.0025
+    (_, plain, *_), = spin_fits([("start", start)], [g.axis], [], *g.prints, P.spin_step_deg,
+                                g.voxel)  # fmt: skip
+    assert surface_err_m(plain, g.truth, g.vid.mesh.vertices) > 0.0025
