@@ -12,6 +12,7 @@ best wins (``spin``: a full sweep, then finer steps about its best).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +26,7 @@ from pipeline.geometry import (
     transform_points,
 )
 from pipeline.register.align import icp
-from pipeline.register.validate import Silhouettes, ViewSet, high_pass, seen_luminance
+from pipeline.register.validate import LUMA, Silhouettes, ViewSet, high_pass, seen_luminance
 
 SPIN_TEST_DEG = (20.0, 50.0, 90.0, 135.0)  # a box maps onto itself at 90/180 only
 MAX_TEST_POINTS = 4000
@@ -34,7 +35,6 @@ MIN_PRINT_POINTS = 50
 SLIDE_M = 0.005  # the slide along the axis searched with the turn (see spin)
 SLIDE_STEP_M = 0.00125
 COARSE_POINTS = 3000  # of the video's print, for the coarse grid
-LUMA = np.array([0.299, 0.587, 0.114])
 
 
 @dataclass
@@ -110,6 +110,10 @@ class SurfacePrint:
     points: np.ndarray
     values: np.ndarray
 
+    @functools.cached_property
+    def tree(self) -> cKDTree:  # built once, queried at every turn of every fit
+        return cKDTree(self.points)
+
     @classmethod
     def from_frames(cls, sil: Silhouettes, points: np.ndarray, normals: np.ndarray,
                     views: ViewSet, offset_m: float) -> SurfacePrint | None:  # fmt: skip
@@ -130,12 +134,12 @@ class SurfacePrint:
         return cls(points, values) if values.std() > 1e-6 else None
 
 
-def print_corr(ref: SurfacePrint, ref_tree: cKDTree, video: SurfacePrint,
-               ref_from_video: np.ndarray, max_dist_m: float) -> float:  # fmt: skip
+def print_corr(ref: SurfacePrint, video: SurfacePrint, ref_from_video: np.ndarray,
+               max_dist_m: float) -> float:
     """Pearson correlation of the two prints at the video's points moved by the 4x4 and
     their nearest reference points (within ``max_dist_m``); -1 without overlap."""
-    moved = video.points @ ref_from_video[:3, :3].T + ref_from_video[:3, 3]
-    dist, idx = ref_tree.query(moved, distance_upper_bound=max_dist_m)
+    moved = transform_points(ref_from_video, video.points)
+    dist, idx = ref.tree.query(moved, distance_upper_bound=max_dist_m)
     ok = np.isfinite(dist)
     if ok.sum() < MIN_PRINT_POINTS:
         return -1.0
@@ -155,7 +159,6 @@ def spin(ref: SurfacePrint, video: SurfacePrint, ref_from_video: np.ndarray, axi
     every ``slide_step_m`` within +-``slide_m`` on a subsample of the video's print, then
     quarter steps about the best on all of it. Returns (the 4x4, the turn in degrees, the
     slide in metres, its correlation)."""
-    tree = cKDTree(ref.points)
     rng = np.random.default_rng(0)
     sub = rng.permutation(len(video.points))[:COARSE_POINTS]
     coarse_print = SurfacePrint(video.points[sub], video.values[sub])
@@ -166,7 +169,7 @@ def spin(ref: SurfacePrint, video: SurfacePrint, ref_from_video: np.ndarray, axi
         return m @ ref_from_video
 
     def best_of(cands, vp: SurfacePrint) -> tuple[tuple[float, float], float]:
-        scores = [print_corr(ref, tree, vp, moved(a, h), max_dist_m) for a, h in cands]
+        scores = [print_corr(ref, vp, moved(a, h), max_dist_m) for a, h in cands]
         k = int(np.argmax(scores))
         return cands[k], float(scores[k])
 

@@ -54,6 +54,7 @@ class ViewSet:
                    images_out if images is not None else None)  # fmt: skip
 
 
+LUMA = np.array([0.299, 0.587, 0.114])  # Rec. 601 luminance of RGB
 HIGH_PASS_K = 24  # neighbours of the photo-consistency's local mean (~4 mm on a 1.5 mm cloud)
 
 
@@ -111,8 +112,7 @@ def color_agreement(
     ok = np.isfinite(dist)
     if ok.sum() < 20:
         return None
-    weights = np.array([0.299, 0.587, 0.114])
-    a, b = video_rgb[ok] @ weights, ref_rgb[idx[ok]] @ weights
+    a, b = video_rgb[ok] @ LUMA, ref_rgb[idx[ok]] @ LUMA
     if a.std() < 1e-6 or b.std() < 1e-6:
         return None  # uniform colour: nothing to compare
     return float(np.corrcoef(a, b)[0, 1])
