@@ -13,18 +13,27 @@ DIRECTIONS = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 
               "top (+z)": (0, 0, 1), "bottom (-z)": (0, 0, -1)}  # fmt: skip
 
 
-def object_dimensions(vertices_m: np.ndarray, rel_sigma: float, voxel_m: float = 0.0) -> dict:
-    """Extents in mm of vertices [V, 3] (reference board frame, z up), two boxes:
-    ``upright``: z from the table up, x/y the smallest rectangle around the footprint
-    (cv2.minAreaRect; length >= width); ``oriented``: open3d's minimal oriented box.
-    sigma_mm: the scale's relative sigma times the extent, with half a marching-cubes
-    voxel (the surface's quantisation) in quadrature."""
+def upright_box(vertices_m: np.ndarray) -> dict:
+    """The upright box of vertices [V, 3] (board frame, z up), in metres: z from the table
+    up, x/y the smallest rectangle around the footprint (cv2.minAreaRect; length >=
+    width). Cheap: the minimal oriented box of a dense mesh takes seconds (8 s for a
+    can's 100k vertices), so evaluation compares upright boxes only."""
     v = np.asarray(vertices_m, float)
     # in mm: OpenCV's rectangle fit rounds tiny coordinates
     (cx, cy), (a, b), yaw = cv2.minAreaRect((v[:, :2] * 1e3).astype(np.float32))
-    (cx, cy), a, b = (cx / 1e3, cy / 1e3), a / 1e3, b / 1e3
-    length, width = max(a, b), min(a, b)
-    height = float(v[:, 2].max() - v[:, 2].min())
+    return {"length": max(a, b) / 1e3, "width": min(a, b) / 1e3,
+            "height": float(v[:, 2].max() - v[:, 2].min()),
+            "yaw_deg": float(yaw if a >= b else yaw + 90.0), "center": (cx / 1e3, cy / 1e3)}
+
+
+def object_dimensions(vertices_m: np.ndarray, rel_sigma: float, voxel_m: float = 0.0) -> dict:
+    """Extents in mm of vertices [V, 3] (reference board frame, z up), two boxes:
+    ``upright`` (``upright_box``) and ``oriented``: open3d's minimal oriented box.
+    sigma_mm: the scale's relative sigma times the extent, with half a marching-cubes
+    voxel (the surface's quantisation) in quadrature."""
+    v = np.asarray(vertices_m, float)
+    box = upright_box(v)
+    (cx, cy), length, width, height = box["center"], box["length"], box["width"], box["height"]
     obb = o3d.geometry.OrientedBoundingBox.create_from_points_minimal(
         o3d.utility.Vector3dVector(v)
     )
@@ -39,7 +48,7 @@ def object_dimensions(vertices_m: np.ndarray, rel_sigma: float, voxel_m: float =
     return {
         "units": "mm",
         "upright": {**mm([length, width, height]), "axes": ["length", "width", "height"],
-                    "yaw_deg": round(float(yaw if a >= b else yaw + 90.0), 3),
+                    "yaw_deg": round(box["yaw_deg"], 3),
                     "footprint_center_mm": [round(cx * 1e3, 3), round(cy * 1e3, 3)]},  # fmt: skip
         "oriented": {**mm(oriented), "center_mm": [round(float(c) * 1e3, 3) for c in obb.center],
                      "rotation": np.asarray(obb.R).tolist()},  # fmt: skip

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.dimensions import object_dimensions
+from pipeline.dimensions import upright_box
 from pipeline.errors import InputError
 from pipeline.geometry import decompose_similarity, transform_points, umeyama
 from pipeline.render.compare import distances_to_mesh, surface_samples
@@ -189,10 +189,14 @@ def surface_metrics(
     }
 
 
+def _upright_mm(vertices: np.ndarray) -> np.ndarray:
+    box = upright_box(vertices)
+    return np.array([box["length"], box["width"], box["height"]]) * 1e3  # [3]
+
+
 def extents_error(rec_vertices: np.ndarray, gt_vertices: np.ndarray) -> dict:
     """Upright-box extents (length, width, height) of the mesh vs the truth."""
-    rec = np.asarray(object_dimensions(rec_vertices, 0.0)["upright"]["extents_mm"])
-    gt = np.asarray(object_dimensions(gt_vertices, 0.0)["upright"]["extents_mm"])
+    rec, gt = _upright_mm(rec_vertices), _upright_mm(gt_vertices)
     rel = (rec - gt) / gt
     return {"axes": ["length", "width", "height"], "extents_mm": rec.tolist(),
             "gt_extents_mm": gt.tolist(), "error_mm": (rec - gt).tolist(),

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.field.bounds import object_bounds
+from pipeline.field.bounds import object_bounds, table_of
 from pipeline.field.config import config_dict, resolve_preset
 from pipeline.field.train import train_field
 from pipeline.geometry import rotation_angle_deg
@@ -113,12 +113,17 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     # The object stands on the reference video's table, so it ends there in every video's
     # frames too (bounds.clip_table): unclipped, the joint field closed the HOPE soup
     # can's recessed bottom with a dome 4.5 mm below the table. What the other videos see
-    # of the bottom lies on or above it, up to the registration's error.
+    # of the bottom lies on or above it, up to the registration's error. It also ends at
+    # every other video's table (registered into this frame): the upright video's masks
+    # leave a dome above the can's top (7 mm at the default preset), the flipped video
+    # stood it on its rim.
+    others = [table_of(t) for v, t in reg.ref_from_video.items() if v != reg.reference]
     bounds = object_bounds(
         [v.mask for v in views], [v.intrinsics for v in views],
         np.stack([v.cam_from_world for v in views]), bounds_params, board_frame=True,
         occupancy_resolution=cfg.occupancy_resolution,
         unit_from_world=None if warm is None else np.asarray(warm[1]["unit_from_world"], float),
+        other_tables=np.array(others) if others else None,
     )  # fmt: skip
     work = Path(inputs.get("work") or DEFAULT_WORK)
     key = cache_key(views, field, bounds_params)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline.geometry import transform_points
 from pipeline.io.atomic import read_json, write_json
 from pipeline.io.capture import read_ground_truth
 from pipeline.io.fanin import load_registered_views, read_registration
@@ -109,9 +110,17 @@ def test_joint_mesh_is_the_whole_object_in_metres(fan):
     assert m["closed"] and colors is not None
     state, info = read_field(out["field"])
     assert info["reference"] == "upright" and set(info["views_per_video"]) == set(VIDEOS)
-    # the object stands on the reference table: the joint field ends there too
-    assert state["keep_plane_unit"] is not None
-    assert verts[:, 2].min() > -1e-5, verts[:, 2].min()
+    # the object stands on the reference table: the joint field ends there too, and at
+    # the flipped video's table, where the box's top stood: z = 0.11 m in this frame
+    planes = np.asarray(state["keep_plane_unit"])  # [K, 4] unit coordinates
+    assert planes.shape == (len(VIDEOS), 4)
+    unit = transform_points(np.asarray(state["unit_from_world"]), verts)
+    assert ((unit @ planes[:, :3].T + planes[:, 3]).min(0) > -1e-5).all()  # cut by both
+    u = np.asarray(state["unit_from_world"])  # scale s, shift t: n.x_w + (n.t + d) / s
+    top_world = np.r_[planes[1, :3], (planes[1, :3] @ u[:3, 3] + planes[1, 3]) / u[0, 0]]
+    np.testing.assert_allclose(top_world[:3] / np.linalg.norm(top_world[:3]), [0, 0, -1],
+                               atol=0.01)  # fmt: skip
+    assert abs(top_world[3] / np.linalg.norm(top_world[:3]) - 0.11) < 1.5e-3
 
 
 def test_coverage_and_dimensions(fan):

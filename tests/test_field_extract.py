@@ -13,7 +13,13 @@ import torch
 
 from pipeline.errors import ReconstructionError
 from pipeline.field.analytic import BoxField, SphereField, position_color, view_color
-from pipeline.field.bounds import cells_above, object_bounds, table_plane_unit
+from pipeline.field.bounds import (
+    cells_above,
+    object_bounds,
+    planes_to_unit,
+    table_of,
+    table_plane_unit,
+)
 from pipeline.field.extract import extract_mesh, extraction_grid, mesh_stats, occupied_box
 from pipeline.field.train import train_field
 from pipeline.geometry import (
@@ -95,6 +101,32 @@ def test_table_plane_cuts_and_closes_the_mesh():
     z_lo = centre_world[2] + (-1 + np.arange(10) * 0.2) * unit_radius_m  # cells' bottoms
     z_hi = z_lo + 0.2 * unit_radius_m
     np.testing.assert_array_equal(keep[0, 0], z_hi > 0)
+
+
+def test_other_videos_table_cuts_the_top():
+    """A second placement stood the object upside down on its table 2 cm above this one:
+    registered into this frame, that table is z <= 0.02 (normal down), and the mesh of
+    a sphere reaching z = 0.04 ends flat there too, closed; occupancy cells wholly above
+    it go."""
+    flip = make_transform(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 0.02]))
+    np.testing.assert_allclose(table_of(flip), [0, 0, -1, 0.02], atol=1e-12)
+    centre_world = np.array([0.02, -0.01, 0.01])
+    radius_m, unit_radius_m = 0.03, 0.05
+    unit_from_world = make_transform(np.eye(3), -centre_world / unit_radius_m, 1 / unit_radius_m)
+    planes = planes_to_unit(np.array([[0, 0, 1.0, 0], table_of(flip)]), centre_world,
+                            unit_radius_m)  # fmt: skip
+    mesh = extract_mesh(SphereField(radius_m / unit_radius_m), unit_from_world, 96,
+                        keep_plane=planes)  # fmt: skip
+    v = mesh.vertices_m
+    assert abs(v[:, 2].min()) < 1e-6 and abs(v[:, 2].max() - 0.02) < 1e-6
+    top = v[:, 2] > 0.02 - 1e-6  # the cut at the upper table: the section at z = 0.02
+    section_r = np.sqrt(radius_m**2 - 0.01**2)
+    assert abs(np.linalg.norm(v[top, :2] - centre_world[:2], axis=1).max() - section_r) \
+        < mesh.voxel_m  # fmt: skip
+    assert mesh_stats(mesh, self_intersection=True)["watertight"]
+    keep = cells_above(planes, 10)  # cells span z = 0.01 + (-1 + 0.2 i) 0.05 ... + 0.01
+    z_lo = centre_world[2] + (-1 + np.arange(10) * 0.2) * unit_radius_m
+    np.testing.assert_array_equal(keep[0, 0], (z_lo + 0.2 * unit_radius_m > 0) & (z_lo < 0.02))
 
 
 def test_largest_component_and_occupancy_region():

@@ -73,7 +73,7 @@ def test_bounds_contain_object_and_are_tight(demo, video, board_frame):
         z_top = (b.center[2] + (-1 + (np.arange(r) + 1) * 2 / r) * b.radius)  # cells' tops
         assert not b.occupancy[:, :, z_top < -1e-9].any()
         np.testing.assert_allclose(transform_points(np.linalg.inv(b.unit_from_world),
-                                   np.array([[0, 0, -b.keep_plane_unit[3]]]))[0, 2], 0.0,
+                                   np.array([[0, 0, -b.keep_plane_unit[0, 3]]]))[0, 2], 0.0,
                                    atol=1e-12)  # fmt: skip
     else:
         assert b.keep_plane_unit is None

@@ -19,7 +19,10 @@
    below z = 0. Seen from above, the masks cannot tell (the space under the object is
    inside every silhouette), so the occupancy ends at the table and ``keep_plane_unit``
    tells extraction to close the mesh there (a flat bottom, what the flipped video's
-   field supplies for real in the fan-in).
+   field supplies for real in the fan-in). The joint field adds the other videos'
+   tables (``other_tables``, world planes): the object also ends where it stood in
+   them, e.g. at the rim of a can's top, which the upright video's masks leave open as
+   a dome above it.
 """
 
 from __future__ import annotations
@@ -53,7 +56,8 @@ class ObjectBounds:
     search_lo: np.ndarray  # [3] the box that was searched
     search_hi: np.ndarray  # [3]
     n_views: int
-    # [4] (a, b, c, d) in unit coordinates: the object is where a x + b y + c z + d >= 0
+    # [K, 4] rows (a, b, c, d) in unit coordinates: the object is where a x + b y + c z + d
+    # >= 0 for every row (the tables it stood on)
     keep_plane_unit: np.ndarray | None = None
 
     def to_dict(self) -> dict:
@@ -69,7 +73,7 @@ class ObjectBounds:
             "occupancy_fraction": float(self.occupancy.mean()),
             "n_views": self.n_views,
             "keep_plane_unit": None if self.keep_plane_unit is None
-            else [float(v) for v in self.keep_plane_unit],
+            else np.asarray(self.keep_plane_unit, float).tolist(),
         }
 
 
@@ -122,12 +126,15 @@ def object_bounds(
     board_frame: bool,
     occupancy_resolution: int = 64,
     unit_from_world: np.ndarray | None = None,
+    other_tables: np.ndarray | None = None,
 ) -> ObjectBounds:
     """Unit sphere and occupancy grid of the object seen in ``masks`` (bool [H, W] each).
 
     ``intrinsics``: one per view or one shared; ``cam_from_world`` [V, 4, 4] in the
     output world (metres, board frame when ``board_frame``). ``unit_from_world``: use this
     normalisation (scale + translation) instead of the hull's (a warm start's).
+    ``other_tables``: [K, 4] world planes (``table_of``) the object also lies above, with
+    ``clip_table``.
     """
     cfw = np.asarray(cam_from_world, float).reshape(-1, 4, 4)
     if len(masks) < MIN_VIEWS:
@@ -176,23 +183,44 @@ def object_bounds(
     unit_occ = ndimage.binary_dilation(unit_occ, np.ones((3, 3, 3), bool))
     plane = None
     if board_frame and params.clip_table:
-        plane = table_plane_unit(center, radius)
+        world = np.array([[0.0, 0.0, 1.0, 0.0]])  # this frame's own table, z >= 0
+        if other_tables is not None:
+            world = np.vstack([world, np.asarray(other_tables, float).reshape(-1, 4)])
+        plane = planes_to_unit(world, center, radius)
         unit_occ &= cells_above(plane, occupancy_resolution)
     return ObjectBounds(unit_from_world, center, radius, h_lo, h_hi, unit_occ, lo, hi, len(masks),
                         plane)  # fmt: skip
 
 
+def table_of(ref_from_video: np.ndarray) -> np.ndarray:
+    """[4] world plane (unit normal, offset) of the table z_video = 0 of a video whose
+    board frame maps into the world by ``ref_from_video`` [4, 4] (rigid, metres): the
+    object is where n . x + d >= 0."""
+    row = np.linalg.inv(np.asarray(ref_from_video, float))[2]  # z_video as a function of x
+    return row / np.linalg.norm(row[:3])
+
+
+def planes_to_unit(planes_world: np.ndarray, center: np.ndarray, radius: float) -> np.ndarray:
+    """World planes [K, 4] in unit coordinates (unit = (world - center) / radius)."""
+    p = np.asarray(planes_world, float).reshape(-1, 4)
+    return np.c_[p[:, :3], (p[:, :3] @ np.asarray(center, float) + p[:, 3]) / radius]
+
+
 def table_plane_unit(center: np.ndarray, radius: float) -> np.ndarray:
-    """The table z_world >= 0 in unit coordinates (unit = (world - center) / radius)."""
-    return np.array([0.0, 0.0, 1.0, float(center[2]) / radius])
+    """The table z_world >= 0 in unit coordinates: [1, 4]."""
+    return planes_to_unit(np.array([0.0, 0.0, 1.0, 0.0]), center, radius)
 
 
-def cells_above(plane: np.ndarray, resolution: int) -> np.ndarray:
-    """bool [R, R, R]: unit-cube cells with any part on the kept side of ``plane``."""
+def cells_above(planes: np.ndarray, resolution: int) -> np.ndarray:
+    """bool [R, R, R]: unit-cube cells with any part on the kept side of every plane
+    (rows of ``planes`` [K, 4])."""
     axis = -1 + (np.arange(resolution) + 0.5) * (2.0 / resolution)
     x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
-    reach = np.abs(plane[:3]).sum() / resolution  # half a cell along the plane's normal
-    return plane[0] * x + plane[1] * y + plane[2] * z + plane[3] >= -reach
+    keep = np.ones(x.shape, bool)
+    for a, b, c, d in np.asarray(planes, float).reshape(-1, 4):
+        reach = (abs(a) + abs(b) + abs(c)) / resolution  # half a cell along the normal
+        keep &= a * x + b * y + c * z + d >= -reach
+    return keep
 
 
 def _warn_at_border(occ: np.ndarray, board_frame: bool) -> None:

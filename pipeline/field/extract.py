@@ -102,21 +102,23 @@ def sample_sdf(
     keep_plane: np.ndarray | None = None,
 ) -> np.ndarray:
     """SDF [nx, ny, nz] float32 at the grid points, clipped to the unit sphere and to the
-    half-space ``keep_plane`` [4] (a, b, c, d: kept where a x + b y + c z + d >= 0)."""
+    half-spaces ``keep_plane`` [K, 4] or [4] (a, b, c, d: kept where a x + b y + c z + d
+    >= 0 for every row)."""
     pts = grid.points()
     dev = model_device(model)
     out = np.empty(len(pts), np.float32)
     raw_lo, raw_hi = np.inf, -np.inf
-    plane = None if keep_plane is None else torch.as_tensor(keep_plane, dtype=torch.float32)
-    if plane is not None:
-        plane = (plane / plane[:3].norm()).to(dev)  # a true distance to the plane
+    plane = None
+    if keep_plane is not None:
+        plane = torch.as_tensor(np.reshape(keep_plane, (-1, 4)), dtype=torch.float32)
+        plane = (plane / plane[:, :3].norm(dim=1, keepdim=True)).to(dev)  # true distances
     for s in range(0, len(pts), batch):
         x = torch.from_numpy(pts[s : s + batch]).to(dev)
         d = model.sdf(x).float()  # [B]
         raw_lo, raw_hi = min(raw_lo, float(d.min())), max(raw_hi, float(d.max()))
         d = torch.maximum(d, torch.linalg.norm(x, dim=-1) - 1.0)
-        if plane is not None:
-            d = torch.maximum(d, -(x @ plane[:3] + plane[3]))
+        if plane is not None:  # outside any of the half-spaces is outside the object
+            d = torch.maximum(d, -(x @ plane[:, :3].T + plane[:, 3]).min(dim=1).values)
         out[s : s + batch] = d.cpu().numpy()
     if not np.all(np.isfinite(out)):
         raise ReconstructionError("the field's SDF is not finite on the extraction grid: "
@@ -207,8 +209,8 @@ def extract_mesh(
 
     ``occupancy``: bool [R, R, R] over the unit cube [-1, 1]^3 bounding the region to
     mesh; ``fixed_dir``: world view direction for ``color="fixed_dir"`` (default
-    straight down); ``keep_plane``: unit-coordinate half-space [4] the mesh is cut to
-    and closed at (ObjectBounds.keep_plane_unit: the table).
+    straight down); ``keep_plane``: unit-coordinate half-spaces [K, 4] the mesh is cut to
+    and closed at (ObjectBounds.keep_plane_unit: the tables).
     """
     grid = extraction_grid(resolution, occupancy)
     verts, faces = surface(sample_sdf(model, grid, keep_plane=keep_plane), grid)

@@ -4,7 +4,8 @@
 ``NeuSField.from_state`` reads, plus ``unit_from_world`` and the occupancy grid) and
 ``field.json`` (transform, preset, frames used, steps, final metrics). Checkpoints are
 ``torch.save`` d to a temporary sibling and moved into place, so a kill never leaves a
-half-written file.
+half-written file. torch is imported inside the functions that need it: stages that
+only read and write meshes (decimate) then start ~2 s sooner.
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import open3d as o3d
-import torch
 
 from pipeline.errors import InputError
 from pipeline.io.atomic import atomic_dir, dumps_json
@@ -29,6 +29,8 @@ SCHEMA = "neuralmeshing.field/1"
 
 def save_checkpoint(path: str | Path, state: dict) -> None:
     """``torch.save`` to a temporary file in the same folder, then ``os.replace``."""
+    import torch  # lazy: see the module docstring
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
@@ -44,6 +46,8 @@ def save_checkpoint(path: str | Path, state: dict) -> None:
 
 def load_checkpoint(path: str | Path) -> dict | None:
     """A checkpoint dict, or None when absent or unreadable (then training starts over)."""
+    import torch  # lazy: see the module docstring
+
     path = Path(path)
     if not path.is_file():
         return None
@@ -55,6 +59,8 @@ def load_checkpoint(path: str | Path) -> dict | None:
 
 def write_field(out_dir: str | Path, model_state: dict, info: dict) -> None:
     """``model.pt`` + ``field.json`` as one atomic directory."""
+    import torch  # lazy: see the module docstring
+
     info = {"schema": SCHEMA, **info}
     text = dumps_json(info)
     with atomic_dir(out_dir) as tmp:
@@ -64,6 +70,8 @@ def write_field(out_dir: str | Path, model_state: dict, info: dict) -> None:
 
 def read_field(field_dir: str | Path) -> tuple[dict, dict]:
     """(model state for ``NeuSField.from_state``, field.json) of a field stage output."""
+    import torch  # lazy: see the module docstring
+
     field_dir = Path(field_dir)
     info = read_stage_json(field_dir / INFO_FILE, "field info")
     if info.get("schema") != SCHEMA:
