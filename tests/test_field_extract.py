@@ -13,13 +13,7 @@ import torch
 
 from pipeline.errors import ReconstructionError
 from pipeline.field.analytic import BoxField, SphereField, position_color, view_color
-from pipeline.field.bounds import (
-    cells_above,
-    object_bounds,
-    planes_to_unit,
-    table_of,
-    table_plane_unit,
-)
+from pipeline.field.bounds import OWN_TABLE, cells_above, object_bounds, planes_to_unit, table_of
 from pipeline.field.extract import extract_mesh, extraction_grid, mesh_stats, occupied_box
 from pipeline.field.train import train_field
 from pipeline.geometry import (
@@ -87,7 +81,7 @@ def test_table_plane_cuts_and_closes_the_mesh():
     radius_m, unit_radius_m = 0.03, 0.05
     unit_from_world = make_transform(np.eye(3), -centre_world / unit_radius_m, 1 / unit_radius_m)
     field = SphereField(radius_m / unit_radius_m)
-    plane = table_plane_unit(centre_world, unit_radius_m)
+    plane = planes_to_unit(OWN_TABLE, centre_world, unit_radius_m)
     mesh = extract_mesh(field, unit_from_world, 96, keep_plane=plane)
     v = mesh.vertices_m
     assert abs(v[:, 2].min()) < 1e-6 and abs(v[:, 2].max() - 0.04) < mesh.voxel_m
@@ -113,7 +107,7 @@ def test_other_videos_table_cuts_the_top():
     centre_world = np.array([0.02, -0.01, 0.01])
     radius_m, unit_radius_m = 0.03, 0.05
     unit_from_world = make_transform(np.eye(3), -centre_world / unit_radius_m, 1 / unit_radius_m)
-    planes = planes_to_unit(np.array([[0, 0, 1.0, 0], table_of(flip)]), centre_world,
+    planes = planes_to_unit(np.array([OWN_TABLE, table_of(flip)]), centre_world,
                             unit_radius_m)  # fmt: skip
     mesh = extract_mesh(SphereField(radius_m / unit_radius_m), unit_from_world, 96,
                         keep_plane=planes)  # fmt: skip

@@ -43,6 +43,7 @@ from pipeline.params import BoundsParams
 
 log = logging.getLogger(__name__)
 MIN_VIEWS = 3
+OWN_TABLE = np.array([0.0, 0.0, 1.0, 0.0])  # the board frame's table as a plane: z >= 0
 
 
 @dataclass
@@ -183,7 +184,7 @@ def object_bounds(
     unit_occ = ndimage.binary_dilation(unit_occ, np.ones((3, 3, 3), bool))
     plane = None
     if board_frame and params.clip_table:
-        world = np.array([[0.0, 0.0, 1.0, 0.0]])  # this frame's own table, z >= 0
+        world = OWN_TABLE[None]
         if other_tables is not None:
             world = np.vstack([world, np.asarray(other_tables, float).reshape(-1, 4)])
         plane = planes_to_unit(world, center, radius)
@@ -204,11 +205,6 @@ def planes_to_unit(planes_world: np.ndarray, center: np.ndarray, radius: float) 
     """World planes [K, 4] in unit coordinates (unit = (world - center) / radius)."""
     p = np.asarray(planes_world, float).reshape(-1, 4)
     return np.c_[p[:, :3], (p[:, :3] @ np.asarray(center, float) + p[:, 3]) / radius]
-
-
-def table_plane_unit(center: np.ndarray, radius: float) -> np.ndarray:
-    """The table z_world >= 0 in unit coordinates: [1, 4]."""
-    return planes_to_unit(np.array([0.0, 0.0, 1.0, 0.0]), center, radius)
 
 
 def cells_above(planes: np.ndarray, resolution: int) -> np.ndarray:
