@@ -269,6 +269,26 @@ def _turned(deg: float) -> np.ndarray:
                           np.zeros(3))  # fmt: skip
 
 
+def test_a_near_tie_prefers_the_fit_that_turns_the_object_over():
+    """The fresh-clone demo's box (measured): the unflipped RANSAC fit won the print by
+    noise; within photo_margin the turned fit goes first, and the near tie still warns."""
+    from pipeline.register.pair import Hypothesis, ambiguity, choose
+
+    measured = [("ransac", _turned(0.0), 0.9681, 0.069), ("turn180", _turned(180.0), 0.9658,
+                0.047), ("ransac1", _turned(0.0), 0.9687, 0.021)]  # fmt: skip
+    fits = [Hypothesis(lab, t, 0.9, 1e-3, iou, iou, iou, iou, None, ph)
+            for lab, t, iou, ph in measured]  # fmt: skip
+    assert choose(fits, 0.02)[0].label == "ransac"  # the print alone
+    ranked = choose(fits, 0.02, P.photo_margin)
+    assert ranked[0].label == "turn180" and {h.label for h in ranked} == {"ransac", "turn180",
+                                                                           "ransac1"}
+    assert ambiguity(ranked, 0.02, P.photo_margin) is not None
+    fits[1].photo_corr = 0.069 - P.photo_margin - 0.01  # a clear print win stays a win
+    assert choose(fits, 0.02, P.photo_margin)[0].label == "ransac"
+    fits[1].photo_corr, fits[1].iou_mean = 0.047, 0.9681 - 0.05  # outside the IoU tie
+    assert choose(fits, 0.02, P.photo_margin)[0].label == "ransac"
+
+
 def test_a_near_tie_on_the_print_is_a_warning():
     from pipeline.register.pair import Hypothesis, ambiguity, choose
 

@@ -130,10 +130,23 @@ def ambiguity(hyps: list[Hypothesis], iou_tie: float, margin: float) -> str | No
     return None
 
 
-def choose(hyps: list[Hypothesis], iou_tie: float) -> list[Hypothesis]:
+def turned_over(ref_from_video: np.ndarray) -> bool:
+    """Does the fit stand the object on another face than in the reference (the video's
+    table normal more than 60 deg from the reference's)?"""
+    return float(np.asarray(ref_from_video)[2, 2]) < 0.5
+
+
+def choose(hyps: list[Hypothesis], iou_tie: float,
+           photo_margin: float | None = None) -> list[Hypothesis]:  # fmt: skip
     """Best first: mean IoU; within ``iou_tie`` of the best, the frames' photo-consistency
     (else the partial meshes' colour agreement), then fitness (silhouettes cannot tell a box
-    from itself turned about an axis; its print can)."""
+    from itself turned about an axis; its print can).
+
+    With ``photo_margin``: when the best leaves the object on the reference's face and a fit
+    that turns it over ties on the silhouettes and comes within the margin on the print,
+    the turned fit goes first. The capture turns the object over between videos, and a
+    box fits itself upside down: on the demo box the print of such twins differed by
+    noise (0.069 unturned vs 0.047 for the right, turned fit in one fresh-clone run)."""
     top = max(h.iou_mean for h in hyps)
 
     def key(h: Hypothesis):
@@ -141,7 +154,15 @@ def choose(hyps: list[Hypothesis], iou_tie: float) -> list[Hypothesis]:
         color = -2.0 if h.color_corr is None else h.color_corr
         return (h.iou_mean >= top - iou_tie, photo, color, h.fitness, h.iou_mean)
 
-    return sorted(hyps, key=key, reverse=True)
+    ranked = sorted(hyps, key=key, reverse=True)
+    best = ranked[0]
+    if photo_margin is None or best.photo_corr is None or turned_over(best.ref_from_video):
+        return ranked
+    for i, h in enumerate(ranked[1:], 1):
+        if (key(h)[0] and h.photo_corr is not None and turned_over(h.ref_from_video)
+                and best.photo_corr - h.photo_corr < photo_margin):  # fmt: skip
+            return [h, *ranked[:i], *ranked[i + 1 :]]
+    return ranked
 
 
 def register_pair(
@@ -216,7 +237,7 @@ def register_pair(
                                       video.photo_views, t, 0.5 * fine_voxel)  # fmt: skip
         hyps.append(Hypothesis(label, t, fitness, rmse, float(a.mean()), float(b.mean()),
                                float(both.mean()), float(both.min()), corr, photo))  # fmt: skip
-    hyps = choose(hyps, p.iou_tie)
+    hyps = choose(hyps, p.iou_tie, p.photo_margin)
     best = hyps[0]
     warn = ambiguity(hyps, p.iou_tie, p.photo_margin)
     if best.iou_mean < p.min_iou:
