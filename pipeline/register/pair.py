@@ -5,8 +5,9 @@
     -> about a continuous symmetry axis (a can's), the turn told by the print (spin.py)
     -> the translation refined on the silhouettes (``silhouette_refine``)
     -> every one scored by silhouette IoU in both videos' frames -> the best mean IoU (ties
-    within ``iou_tie``: the best colour agreement, then ICP fitness) -> below ``min_iou`` an
-    error naming the video -> relative scale by scale-free ICP.
+    within ``iou_tie``: the best colour agreement, then ICP fitness; a fit that turns the
+    object over beats one within ``photo_margin`` that does not, ``choose``) -> below
+    ``min_iou`` an error naming the video -> relative scale by scale-free ICP.
 """
 
 from __future__ import annotations
