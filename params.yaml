@@ -184,7 +184,8 @@ register:
   points: {}
   min_iou: 0.9                 # mean silhouette IoU below this = "registration failed" error
   iou_tie: 0.02                # IoUs this close tie: colour agreement, then ICP fitness decide
-  max_scale_disagreement: 0.02 # |scale_ratio - 1| above = error (beyond 3 sigma: a warning)
+  max_scale_disagreement: 0.03 # |scale_ratio - 1| above = error (beyond 3 sigma: a warning)
+  scale_sigma_floor: 0.005     # the mesh size ratio's own sigma, added to the markers' one
   table_cut_m: 0.002           # ignore the flat table cut below this z
   n_points: 30000              # surface samples per partial mesh
   voxel_fractions: [0.02, 0.03, 0.045]  # RANSAC voxel sizes / mesh diagonal

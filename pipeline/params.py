@@ -370,7 +370,13 @@ class RegisterParams(Section):
     min_iou: float = Field(0.9, gt=0, le=1, description="mean silhouette IoU below = failure")
     iou_tie: float = Field(0.02, ge=0, description="IoUs this close tie: colour, fitness decide")
     max_scale_disagreement: float = Field(
-        0.02, gt=0, description="|scale_ratio - 1| above = error (beyond 3 sigma: a warning)"
+        0.03, gt=0, description="|scale_ratio - 1| above = error (beyond 3 sigma: a warning)"
+    )
+    # The registered partial meshes' size ratio is itself this uncertain: each video's
+    # partial mesh has its own few-tenths-of-a-mm bias; on correct captures of the demo box
+    # and the HOPE soup it came out 0.981-1.001 (sd ~0.7 %), far beyond the markers' ~0.1 %
+    scale_sigma_floor: float = Field(
+        0.005, ge=0, description="relative: added in quadrature to the markers' sigma"
     )
     table_cut_m: float = Field(0.002, ge=0, description="ignore the flat table cut below this z")
     n_points: int = Field(30000, ge=1000, description="surface samples per partial mesh")

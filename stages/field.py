@@ -50,15 +50,30 @@ CHECKPOINT = "checkpoint.pt"
 KEY_FILE = "key.json"
 CHECKPOINT_EVERY = 200
 CACHE_VERSION = 1  # bump when the meaning of a checkpoint changes
+FIELD_CODE = Path(__file__).resolve().parents[1] / "pipeline" / "field"
 log = logging.getLogger(__name__)
 
 
-def cache_key(views: list[TrainView], field: FieldParams, bounds: BoundsParams) -> str:
-    """Hash of everything a checkpoint depends on: pixels, masks, cameras, params, versions."""
+def code_fingerprint(root: Path | None = None) -> str:
+    """Hash of the training code's sources (``FIELD_CODE``): a checkpoint from another
+    version of the field code (an upgrade, a fix) must not be resumed as this one's."""
+    h = hashlib.sha256()
+    for path in sorted((root or FIELD_CODE).glob("*.py")):
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def cache_key(views: list[TrainView], field: FieldParams, bounds: BoundsParams,
+              start: dict[str, np.ndarray] | None = None) -> str:  # fmt: skip
+    """Hash of everything a checkpoint depends on: pixels, masks, cameras, params, code
+    and the arrays training starts from (``start``: the unit sphere, the occupancy, a
+    warm-start state), which the joint field derives from more than its own inputs."""
     h = hashlib.sha256()
     meta = {
         "version": CACHE_VERSION,
         "torch": torch.__version__,
+        "code": code_fingerprint(),
         "field": field.model_dump(mode="json"),
         "bounds": bounds.model_dump(mode="json"),
     }
@@ -69,7 +84,21 @@ def cache_key(views: list[TrainView], field: FieldParams, bounds: BoundsParams) 
         h.update(np.packbits(v.mask).tobytes())
         h.update(json.dumps(v.intrinsics.to_dict(), sort_keys=True).encode())
         h.update(np.round(np.asarray(v.cam_from_world, float), 12).tobytes())
+    for name, arr in sorted((start or {}).items()):
+        a = np.ascontiguousarray(arr)
+        h.update(f"{name}:{a.dtype}:{a.shape}".encode())
+        h.update(np.round(a, 12).tobytes() if a.dtype.kind == "f" else a.tobytes())
     return h.hexdigest()[:20]
+
+
+def bounds_start(bounds: ObjectBounds) -> dict[str, np.ndarray]:
+    """What training starts from in ``bounds``, for ``cache_key``."""
+    start = {"unit_from_world": np.asarray(bounds.unit_from_world, float)}
+    if bounds.occupancy is not None:
+        start["occupancy"] = np.asarray(bounds.occupancy, bool)
+    if bounds.keep_plane_unit is not None:
+        start["keep_plane_unit"] = np.asarray(bounds.keep_plane_unit, float)
+    return start
 
 
 def open_work(work: Path, key: str) -> dict | None:
@@ -143,7 +172,7 @@ def main(
                            bounds_params, board_frame=scaled,
                            occupancy_resolution=cfg.occupancy_resolution)  # fmt: skip
     work = Path(inputs.get("work") or DEFAULT_WORK / video)
-    key = cache_key(views, field, bounds_params)
+    key = cache_key(views, field, bounds_params, start=bounds_start(bounds))
     resume = open_work(work, key)
 
     def on_checkpoint(state: dict) -> None:

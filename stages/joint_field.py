@@ -42,7 +42,14 @@ from pipeline.io.field import read_field, save_checkpoint
 from pipeline.io.stage_inputs import read_stage_json
 from pipeline.params import BoundsParams, JointFieldParams, load_params
 from stages._common import run_stage, split_paths, stage_parser
-from stages.field import CHECKPOINT, CHECKPOINT_EVERY, cache_key, open_work, write_outputs
+from stages.field import (
+    CHECKPOINT,
+    CHECKPOINT_EVERY,
+    bounds_start,
+    cache_key,
+    open_work,
+    write_outputs,
+)
 
 STAGE = "joint_field"
 INPUTS = ["frames", "sfm", "markers", "masks", "register", "fields"]
@@ -126,7 +133,10 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
         other_tables=np.array(others) if others else None,
     )  # fmt: skip
     work = Path(inputs.get("work") or DEFAULT_WORK)
-    key = cache_key(views, field, bounds_params)
+    start = bounds_start(bounds)
+    if warm is not None:  # the reference field's weights: they change with its own inputs
+        start.update({f"warm.{k}": t.detach().cpu().numpy() for k, t in warm[0].items()})
+    key = cache_key(views, field, bounds_params, start=start)
     resume = open_work(work, key)
     t_train = time.perf_counter()
     result = train_field(

@@ -13,6 +13,7 @@ past ``register.max_scale_disagreement``, is an error naming the video; nothing 
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -80,9 +81,13 @@ def entry(result: PairResult, sigma: float, p: RegisterParams) -> dict:
             "was measured wrong (check marker.board.square_m, the printout's scale) or the "
             "registration is wrong", video=video)  # fmt: skip
     warnings = list(result.warnings)
-    if sigma > 0 and off > 3 * sigma:
-        warnings.append(f"scale ratio {result.scale_ratio:.5f} is {off / sigma:.1f} sigma from 1 "
-                        f"(sigma {100 * sigma:.3f} %)")  # fmt: skip
+    # the ratio of two reconstructions' sizes is only as exact as they are: the markers'
+    # sigma alone flagged every correct box capture (0.981-0.994 at 3 x 0.09 %)
+    check = math.hypot(sigma, p.scale_sigma_floor)
+    if check > 0 and off > 3 * check:
+        warnings.append(f"scale ratio {result.scale_ratio:.5f} is {off / check:.1f} sigma from 1 "
+                        f"(sigma {100 * check:.2f} %: the markers' {100 * sigma:.3f} % and "
+                        f"register.scale_sigma_floor {p.scale_sigma_floor})")  # fmt: skip
     return {
         "ref_from_video": np.asarray(best.ref_from_video).tolist(),
         "method": result.method, "hypothesis": best.label,
@@ -90,7 +95,7 @@ def entry(result: PairResult, sigma: float, p: RegisterParams) -> dict:
         "iou_ref_in_video": best.iou_ref_in_video, "iou_video_in_ref": best.iou_video_in_ref,
         "color_corr": best.color_corr, "fitness": best.fitness,
         "inlier_rmse_m": best.inlier_rmse_m, "scale_ratio": result.scale_ratio,
-        "scale_ratio_sigma": sigma, "points_rms_m": result.points_rms_m,
+        "scale_ratio_sigma": sigma, "scale_check_sigma": check, "points_rms_m": result.points_rms_m,
         "warnings": warnings, "wall_s": round(result.wall_s, 2),
         "hypotheses": [h.to_dict() for h in result.hypotheses],
     }  # fmt: skip
@@ -99,7 +104,8 @@ def entry(result: PairResult, sigma: float, p: RegisterParams) -> dict:
 def reference_entry() -> dict:
     return {"ref_from_video": np.eye(4).tolist(), "method": "reference", "hypothesis": None,
             "iou_mean": None, "iou_min": None, "fitness": None, "inlier_rmse_m": None,
-            "scale_ratio": 1.0, "scale_ratio_sigma": 0.0, "warnings": [],
+            "scale_ratio": 1.0, "scale_ratio_sigma": 0.0, "scale_check_sigma": 0.0,
+            "warnings": [],
             "hypotheses": []}  # fmt: skip
 
 

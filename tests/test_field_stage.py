@@ -225,6 +225,31 @@ def test_work_dir_is_keyed_by_inputs(tmp_path):
     assert json.loads((work / field_stage.KEY_FILE).read_text()) == {"key": "b"}
 
 
+def test_cache_key_covers_the_code_and_the_arrays_training_starts_from(tmp_path, monkeypatch):
+    fp, bp = FieldParams(), BoundsParams()
+    occ = np.zeros((8, 8, 8), bool)
+    start = {"unit_from_world": np.eye(4), "occupancy": occ}
+    base = field_stage.cache_key([], fp, bp, start=start)
+    assert field_stage.cache_key([], fp, bp, start={k: v.copy() for k, v in start.items()}) == base
+    occ2 = occ.copy()
+    occ2[3, 4, 5] = True  # one more occupied cell (e.g. another video's table moved)
+    assert field_stage.cache_key([], fp, bp, start={**start, "occupancy": occ2}) != base
+    u2 = np.eye(4)
+    u2[0, 3] = 1e-6
+    assert field_stage.cache_key([], fp, bp, start={**start, "unit_from_world": u2}) != base
+    assert field_stage.cache_key([], fp, bp) != base
+    # the training code: a copy of pipeline/field keys the same, an edited one does not
+    code = tmp_path / "field"
+    code.mkdir()
+    for src in field_stage.FIELD_CODE.glob("*.py"):
+        (code / src.name).write_bytes(src.read_bytes())
+    monkeypatch.setattr(field_stage, "FIELD_CODE", code)
+    assert field_stage.cache_key([], fp, bp, start=start) == base
+    with open(code / "render.py", "a") as f:
+        f.write("\n# a fix\n")
+    assert field_stage.cache_key([], fp, bp, start=start) != base
+
+
 # --- params and dvc.yaml ----------------------------------------------------------------
 def test_params_yaml_mirrors_defaults():
     p = load_params(REPO / "params.yaml", "bounds", "partial_mesh")

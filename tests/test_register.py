@@ -21,6 +21,7 @@ from pipeline.io.field import write_ply
 from pipeline.params import RegisterParams, ScaleParams
 from pipeline.register import PartialMesh, VideoSide, register_pair
 from pipeline.register.align import from_point_pairs, table_contact
+from pipeline.register.pair import Hypothesis, PairResult
 from pipeline.register.synthetic import dense_colored, gt_views
 from pipeline.register.validate import Silhouettes
 from pipeline.scale import fuse_scales
@@ -222,6 +223,26 @@ def test_register_stage(stage_inputs, truth, tmp_path):
     assert max(errors(np.array(e["ref_from_video"]), truth)) <= 2.0
     assert e["iou_mean"] > 0.9 and e["scale_ratio_sigma"] == pytest.approx(np.sqrt(2) * 3e-4)
     assert read_json(outs["metrics"])["videos"]["flipped"]["iou_mean"] == e["iou_mean"]
+
+
+def _pair(scale_ratio: float) -> PairResult:
+    h = Hypothesis("fit", np.eye(4), 0.9, 0.001, 0.95, 0.95, 0.95, 0.9, 0.9, 0.5)
+    return PairResult("flipped", "auto", h, [h], scale_ratio)
+
+
+@pytest.mark.parametrize(("ratio", "warns"), [(0.981, True), (0.989, False), (1.012, False),
+                                              (1.016, True)])  # fmt: skip
+def test_scale_warning_allows_for_the_meshes_own_sigma(ratio, warns):
+    # the markers' sigma (0.09 %) alone would flag every correct box capture (0.981-0.994);
+    # with the 0.5 % floor, 3 sigma is 1.52 %: the fresh-clone demo's 0.989 passes quietly
+    e = register_stage.entry(_pair(ratio), 9e-4, P)
+    assert e["scale_check_sigma"] == pytest.approx(np.hypot(9e-4, P.scale_sigma_floor))
+    assert any("scale ratio" in w for w in e["warnings"]) == warns
+
+
+def test_scale_disagreement_past_the_limit_is_an_error():
+    with pytest.raises(ReconstructionError, match="max_scale_disagreement"):
+        register_stage.entry(_pair(1 / 0.965), 9e-4, P)
 
 
 def test_register_stage_writes_nothing_on_failure(gt, stage_inputs, tmp_path):
