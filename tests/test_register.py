@@ -23,7 +23,7 @@ from pipeline.register import PartialMesh, VideoSide, register_pair
 from pipeline.register.align import from_point_pairs, table_contact
 from pipeline.register.pair import Hypothesis, PairResult
 from pipeline.register.synthetic import dense_colored, gt_views
-from pipeline.register.validate import Silhouettes
+from pipeline.register.validate import Silhouettes, iou, silhouette_ious
 from pipeline.scale import fuse_scales
 from pipeline.synth.scene import make_box
 from stages import register as register_stage
@@ -223,6 +223,29 @@ def test_register_stage(stage_inputs, truth, tmp_path):
     assert max(errors(np.array(e["ref_from_video"]), truth)) <= 2.0
     assert e["iou_mean"] > 0.9 and e["scale_ratio_sigma"] == pytest.approx(np.sqrt(2) * 3e-4)
     assert read_json(outs["metrics"])["videos"]["flipped"]["iou_mean"] == e["iou_mean"]
+
+
+def test_what_lies_under_the_viewing_videos_table_is_hidden(gt, sides, truth):
+    """A partial mesh is closed with a bulge over the face its video never saw (the one the
+    other video's table stands on). In the other video that bulge lies under the table,
+    which hides it: the right fit keeps its IoU."""
+    flipped = sides["flipped"].mesh
+    top = flipped.vertices[:, 2].max()
+    centre = flipped.vertices[:, :2].mean(0)
+    slab = make_box((0.08, 0.06, 0.02))  # on its own table: z in [0, 0.02]
+    slab = dense_colored(slab, EDGE_M)
+    offset = np.r_[centre, top + 0.0015]  # all of it under the other table, by >= 1.5 mm
+    bulged = PartialMesh(np.vstack([flipped.vertices, slab.vertices + offset]),
+                         np.vstack([flipped.faces, slab.faces + len(flipped.vertices)]),
+                         np.vstack([flipped.colors, slab.colors]))  # fmt: skip
+    assert (bulged.vertices @ truth[:3, :3].T + truth[:3, 3])[:, 2].min() < -0.015
+    ref_views = sides["upright"].views
+    plain = silhouette_ious(Silhouettes(flipped), ref_views, truth)
+    hidden = silhouette_ious(Silhouettes(bulged), ref_views, truth)
+    seen = np.array([iou(Silhouettes(bulged).render(k, c @ truth), m) for k, c, m in zip(
+        ref_views.intrinsics, ref_views.cam_from_world, ref_views.masks, strict=True)])
+    assert hidden.mean() > plain.mean() - 0.005, (hidden.mean(), plain.mean())
+    assert seen.mean() < plain.mean() - 0.03, (seen.mean(), plain.mean())  # the test can fail
 
 
 def _pair(scale_ratio: float) -> PairResult:

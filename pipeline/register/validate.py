@@ -15,6 +15,8 @@ from pipeline.hull import in_image, project
 from pipeline.register.cloud import PartialMesh
 from pipeline.synth.render import normalized_coords
 
+TABLE_TOL_M = 0.001  # hits this far under a view's table still count (its plane's error)
+
 
 @dataclass
 class ViewSet:
@@ -76,13 +78,26 @@ class Silhouettes:
             self._dirs[k] = np.concatenate([xy, np.ones((len(xy), 1))], 1)
         return self._dirs[k]
 
-    def render(self, intr: Intrinsics, cam_from_mesh: np.ndarray) -> np.ndarray:
-        """bool [h, w]: pixels whose ray hits the mesh."""
+    def render(self, intr: Intrinsics, cam_from_mesh: np.ndarray,
+               world_from_mesh: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """bool [h, w]: pixels whose ray hits the mesh.
+
+        With ``world_from_mesh`` (the viewing video's board frame: its table is z = 0, the
+        camera above it), a first hit below the table does not count: the table hides it.
+        A partial mesh is closed over what its own video never saw: a bulge over the face
+        that stands on the other video's table (17 mm over a milk carton's bottom in one
+        quick run). Seen from that video, the bulge lies under the table."""
         mesh_from_cam = np.linalg.inv(cam_from_mesh)
         d = self._cam_dirs(intr) @ mesh_from_cam[:3, :3].T  # [P, 3]
         o = np.broadcast_to(mesh_from_cam[:3, 3], d.shape)
         rays = o3d.core.Tensor(np.concatenate([o, d], 1).astype(np.float32))
-        hit = np.isfinite(self.scene.cast_rays(rays)["t_hit"].numpy())
+        t = self.scene.cast_rays(rays)["t_hit"].numpy()  # [P], inf: no hit
+        hit = np.isfinite(t)
+        if world_from_mesh is not None:
+            w = np.asarray(world_from_mesh, float)[2]  # world z of a mesh point: w[:3] . p + w[3]
+            idx = np.flatnonzero(hit)
+            z = (o[idx] + t[idx, None] * d[idx]) @ w[:3] + w[3]
+            hit[idx[z < -TABLE_TOL_M]] = False
         return hit.reshape(intr.height, intr.width)
 
 
@@ -94,7 +109,7 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
 def silhouette_ious(sil: Silhouettes, views: ViewSet, views_from_mesh: np.ndarray) -> np.ndarray:
     """IoU [N] of the mesh rendered in each view (mesh frame -> views' world by the 4x4)."""
     return np.array([
-        iou(sil.render(k, c @ views_from_mesh), m)
+        iou(sil.render(k, c @ views_from_mesh, views_from_mesh), m)
         for k, c, m in zip(views.intrinsics, views.cam_from_world, views.masks, strict=True)
     ])  # fmt: skip
 
