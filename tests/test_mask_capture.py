@@ -191,6 +191,22 @@ def test_table_cue_marks_table_not_object(demo, monkeypatch):
     assert both.mean() > 0.95 and np.percentile(np.abs(fast - slow)[both], 99) < 0.5
 
 
+def test_first_region_grows_past_points_found_low_on_the_object(demo):
+    """SfM may find points on part of an object only (a bottle standing on its cap: none
+    above 6 cm of its 22). Keep only the demo box's points below 2 cm of its 11: the first
+    region's box (points + 6 cm + 20 %) then ends at ~9.5 cm, and it must grow to the top."""
+    _, inputs = demo
+    gt = read_ground_truth(REPO / "data/capture/ground_truth.json").videos["upright"]
+    views, points = board_frame_views(inputs["upright"], step=3)
+    low = points.xyz[:, 2] < 0.02
+    assert low.sum() >= 10 and (points.xyz[:, 2] > 0.08).any()
+    points = ScenePoints(points.xyz[low], points.error_px[low], points.track_length[low])
+    res = segment_video(views, MaskParams(), points=points, table=True)
+    index = {f["name"]: f["source_index"] for f in read_frames(inputs["upright"]["frames"])[1]}
+    ious = np.array([iou(m, gt.mask(index[n])) for n, m in zip(res.names, res.masks, strict=True)])
+    assert ious.mean() >= 0.94, np.round(ious, 3)  # 0.968; without growing 0.928
+
+
 # --- bad input --------------------------------------------------------------------------
 
 

@@ -34,6 +34,8 @@ from pipeline.mask.views import View
 from pipeline.params import MaskParams
 
 RISE = 3  # an object's cluster rises this many min_height_m above the table
+GROW_ROUNDS = 3  # the first region's box grows at most this often ...
+GROW_FRAC = 0.5  # ... by this share of its size, on each side the region touches
 
 NO_POINTS_HINT = (
     "draw the object's box in one frame (`neuralmeshing select-box <video>`, or set "
@@ -107,15 +109,29 @@ def object_points(points: ScenePoints, centre: np.ndarray, p: MaskParams) -> np.
     return obj
 
 
-def object_grid(obj: np.ndarray, p: MaskParams, views: list[View]):
-    """Voxel grid from the table up around the object points, padded by ``search_margin_m``
-    plus 20 % of their extent: SfM finds few points on an object (a soup can: 5-20), on
-    its textured parts only; the object may reach that far past them."""
+def object_box(obj: np.ndarray, p: MaskParams) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) [3] around the object points, padded by ``search_margin_m`` plus 20 % of
+    their extent: SfM finds few points on an object (a soup can: 5-20), on its textured
+    parts only; the object may reach that far past them."""
     pts = with_footprint(obj)
     lo, hi = pts.min(0), pts.max(0)
     pad = p.search_margin_m + 0.2 * float(np.max(hi - lo))
-    return grid_around(lo - pad, hi + pad, p.voxels, floor=True, views=views,
+    return lo - pad, hi + pad
+
+
+def object_grid(box: tuple[np.ndarray, np.ndarray], p: MaskParams, views: list[View]):
+    """Voxel grid from the table up over ``box``."""
+    return grid_around(box[0], box[1], p.voxels, floor=True, views=views,
                        voxel_px=FIRST_VOXEL_PX)
+
+
+def touching_sides(occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) bool [3]: does the occupancy reach the grid's low / high face on each
+    axis (the low z face is the table: never)."""
+    low = np.array([occ.take(0, axis=a).any() for a in range(3)])
+    high = np.array([occ.take(-1, axis=a).any() for a in range(3)])
+    low[2] = False
+    return low, high
 
 
 def geometric_region(
@@ -124,27 +140,43 @@ def geometric_region(
     """First region. Without the table cue: convex hull of the object points and their feet
     on the table, grown by ``margin_m``. With it: the grid carved by every view's
     not-table pixels (what stands on the table near the points), standing on the table."""
-    grid = object_grid(obj, p, views)
+    box = object_box(obj, p)
     if cue is None:
+        grid = object_grid(box, p, views)
         occ = convex_occupancy(grid, with_footprint(obj), p.margin_m)
         return Region(grid, occ, obj, table=True)
-    boxes = [grid_box(grid, v) for v in views]
-
-    def not_table_of(i: int, view: View) -> np.ndarray:
-        box = boxes[i]
-        return ~cue.table(i, box) if box else np.ones(view.shape, bool)
-
-    not_table = parallel_map(not_table_of, views, p.n_jobs, "mask: table cue")
-    cams = np.stack([v.cam_from_world for v in views])
-    occ = carve_coarse_to_fine(grid, not_table, [v.intr for v in views], cams,
-                               max_misses=math.floor(p.hull_miss_frac * len(views)))  # fmt: skip
-    occ = component_with(occ, grid, obj)
+    for growth in range(GROW_ROUNDS + 1):
+        grid, occ = _carve_not_table(obj, box, views, p, cue)
+        low, high = touching_sides(occ)
+        if growth == GROW_ROUNDS or not (low.any() or high.any()):
+            break
+        # What stands there reaches the box's side: SfM found points on part of the
+        # object only (a bottle on its cap: none on its body above 6 cm). Grow that way.
+        size = box[1] - box[0]
+        box = (box[0] - low * GROW_FRAC * size, box[1] + high * GROW_FRAC * size)
     if not occ.any():
         raise InputError(
             "the table cue leaves nothing standing where the SfM points are: the points are "
             f"not on an object. Set mask.plane_cue: false, or {NO_POINTS_HINT}"
         )
     return Region(grid, stand_on_table(occ, grid), obj, table=True)
+
+
+def _carve_not_table(obj, box, views: list[View], p: MaskParams, cue: TableCue):
+    """(grid over ``box``, its voxels that every view's table cue calls not table, in
+    the component of the object points)."""
+    grid = object_grid(box, p, views)
+    boxes = [grid_box(grid, v) for v in views]
+
+    def not_table_of(i: int, view: View) -> np.ndarray:
+        crop = boxes[i]
+        return ~cue.table(i, crop) if crop else np.ones(view.shape, bool)
+
+    not_table = parallel_map(not_table_of, views, p.n_jobs, "mask: table cue")
+    cams = np.stack([v.cam_from_world for v in views])
+    occ = carve_coarse_to_fine(grid, not_table, [v.intr for v in views], cams,
+                               max_misses=math.floor(p.hull_miss_frac * len(views)))  # fmt: skip
+    return grid, component_with(occ, grid, obj)
 
 
 def grid_box(grid: VoxelGrid, view: View, pad_px: int = 8) -> tuple[slice, slice] | None:
