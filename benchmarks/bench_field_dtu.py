@@ -3,6 +3,7 @@
     python benchmarks/bench_field_dtu.py                 # default preset, 800x600 (~20 min)
     python benchmarks/bench_field_dtu.py --quick         # smoke run: quick preset, 400x300
     python benchmarks/bench_field_dtu.py --steps 500 --out /tmp/dtu.json
+    python benchmarks/bench_field_dtu.py --set sh_degree=1 --out /tmp/dtu_sh1.json
 
 Every 8th view (0, 8, 16, ...) is held out; the field trains on the rest (masked
 frames, cameras_sphere.npz poses, millimetres), bounds from the visual hull of the
@@ -71,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--resolution", type=int, default=256, help="marching cubes resolution")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--quick", action="store_true", help="smoke run: quick preset, scale 0.25")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="field overrides (pipeline/field/config.py keys), e.g. sh_degree=1")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "field_dtu.json")
     p.add_argument("--save-state", type=Path, default=None,
                    help="also torch.save the trained state and bounds here (for re-scoring)")
@@ -82,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"DTU scan 37 not found at {root} (set NM_SHARED_DATA)", file=sys.stderr)
         return 1
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    field = FieldParams(preset=args.preset, steps=args.steps, device=args.device)
+    overrides = dict(kv.split("=", 1) for kv in args.set)  # pydantic checks keys and types
+    field = FieldParams(preset=args.preset, steps=args.steps, device=args.device, **overrides)
     cfg = resolve_preset(field)
 
     views = load_dtu(root, args.scale)

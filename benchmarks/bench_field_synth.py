@@ -4,6 +4,7 @@
     python benchmarks/bench_field_synth.py --capture DIR/ground_truth.json --video upright
     python benchmarks/bench_field_synth.py --fresh               # render a new 640x480 capture
     python benchmarks/bench_field_synth.py --preset quick --steps 300 --out /tmp/s.json
+    python benchmarks/bench_field_synth.py --set sh_degree=4 --out /tmp/s_sh4.json
 
 Ground-truth cameras and masks (tests/_gt_workspace.py) feed the real `field` and
 `partial_mesh` stages (board frame, metres). The ground-truth surface counts where a
@@ -46,6 +47,7 @@ from pipeline.params import (  # noqa: E402
 from pipeline.render.compare import (  # noqa: E402
     chamfer,
     face_normals,
+    outward_distances,
     surface_colors,
     surface_samples,
     visible_from_cameras,
@@ -83,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--resolution", type=int, default=PartialMeshParams().resolution)
     p.add_argument("--max-side-px", type=int, default=640)
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="field overrides (pipeline/field/config.py keys), e.g. sh_degree=4")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks/results/field_synth.json")
     args = p.parse_args(argv)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
@@ -94,7 +98,9 @@ def main(argv: list[str] | None = None) -> int:
             args.video = "upright"
         gt = read_ground_truth(args.capture)
         ws = build_workspace(gt, args.video, tmp / "ws", max_side_px=args.max_side_px)
-        field = FieldParams(preset=args.preset, steps=args.steps, device=args.device)
+        overrides = dict(kv.split("=", 1) for kv in args.set)  # pydantic checks keys and types
+        field = FieldParams(preset=args.preset, steps=args.steps, device=args.device,
+                            **overrides)  # fmt: skip
         outs = {"field": tmp / "field", "log": tmp / "log.csv", "metrics": tmp / "field.json"}
         t0 = time.perf_counter()
         field_stage.main({"field": field, "bounds": BoundsParams()},
@@ -124,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     vis_tri[gt_tri[vis]] = True
     rec_pts, _ = surface_samples(verts, faces, N_SAMPLES, seed=1)
     ch = chamfer(rec_pts, verts, faces, gt_pts[vis], gv, gf)
+    out_mm = outward_distances(rec_pts, gv, gf) * 1e3  # + where the mesh stands out
 
     # the NeuS2-style baseline colours: the same vertices queried looking straight down
     model = NeuSField.from_state(state).eval()
@@ -140,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         "dataset": f"{args.capture} video {args.video}: {len(cams)} frames "
                    f"{cams.intrinsics[0].width}x{cams.intrinsics[0].height}, GT cameras+masks",
         "preset": args.preset,
+        "overrides": dict(kv.split("=", 1) for kv in args.set),
         "steps": field_metrics["steps"],
         "field_stage_s": round(field_s, 1),
         "train_s": field_metrics["train_s"],
@@ -150,6 +158,10 @@ def main(argv: list[str] | None = None) -> int:
         "chamfer_mm": round(ch["chamfer"] * 1000, 4),
         "accuracy_mm": mm(ch["accuracy"]),
         "completeness_mm": mm(ch["completeness"]),
+        # the largest bumps set the extents: a box grows by about its sides' maxima
+        "outward_mm": {"median": round(float(np.median(out_mm)), 4),
+                       **{f"p{q}": round(float(np.percentile(out_mm, q)), 4) for q in (95, 99)},
+                       "max": round(float(out_mm.max()), 4)},  # fmt: skip
         "vertex_colour_error": col,
         "rerender_training_views": {k: rerender[k] for k in ("masked", "frame", "mask_iou_mean")},
         "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),

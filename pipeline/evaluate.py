@@ -47,7 +47,7 @@ import numpy as np
 from pipeline.dimensions import upright_box
 from pipeline.errors import InputError
 from pipeline.geometry import decompose_similarity, transform_points, umeyama
-from pipeline.render.compare import distances_to_mesh, surface_samples
+from pipeline.render.compare import distances_to_mesh, outward_distances, surface_samples
 from pipeline.render.evaluate import EvalView, masked_target
 from pipeline.render.mesh_render import MeshRenderer
 from pipeline.render.metrics import ErrorSums, image_errors, mask_iou, summarize
@@ -177,7 +177,8 @@ def surface_metrics(
     """Accuracy / completeness / Chamfer in mm and completeness within ``within_m``."""
     rec_pts, _ = surface_samples(rec_vertices, rec_faces, n_samples, seed)
     gt_pts, _ = surface_samples(gt_vertices, gt_faces, n_samples, seed + 1)
-    acc = distances_to_mesh(rec_pts, gt_vertices, gt_faces)  # [n]
+    signed = outward_distances(rec_pts, gt_vertices, gt_faces)  # [n], + outside the truth
+    acc = np.abs(signed)
     comp = distances_to_mesh(gt_pts, rec_vertices, rec_faces)  # [n]
     return {
         "chamfer_mm": float((acc.mean() + comp.mean()) / 2 * 1e3),
@@ -186,6 +187,11 @@ def surface_metrics(
         "within_mm": within_m * 1e3,
         "completeness_within": float((comp <= within_m).mean()),
         "accuracy_within": float((acc <= within_m).mean()),
+        # how far the surface stands out of the truth: a box's extents exceed the truth by
+        # about the largest such bump on each side (a bias of the median: a scale error)
+        "outward_mm": {"median": float(np.median(signed) * 1e3),
+                       **{f"p{q}": float(np.percentile(signed, q) * 1e3) for q in (95, 99)},
+                       "max": float(signed.max() * 1e3)},  # fmt: skip
     }
 
 

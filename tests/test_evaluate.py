@@ -101,6 +101,13 @@ def test_geometry_errors_of_known_distortions():
     g = surface_metrics(grown, f, v, f, 4000, 0, 0.002)
     assert 0.5 < g["chamfer_mm"] < 1.1 and g["completeness_within"] == 1.0
     assert surface_metrics(grown, f, v, f, 4000, 0, 0.0004)["completeness_within"] < 0.5
+    # signed: the grown box stands 0.5..1.1 mm out of the truth, the shrunk one as far in;
+    # the triangles' winding does not matter
+    out = g["outward_mm"]
+    assert 0.5 < out["median"] < 1.1 and 1.0 < out["max"] < 1.4  # corner: (0.7, 0.5, 1.1) mm
+    shrunk = surface_metrics((v - centre) / 1.02 + centre, f, v, f[:, ::-1], 4000, 0, 0.002)
+    assert -1.1 < shrunk["outward_mm"]["median"] < -0.5 and shrunk["outward_mm"]["max"] < 0
+    assert abs(exact["outward_mm"]["max"]) < 1e-3
     e = extents_error(grown, v)
     np.testing.assert_allclose(e["rel_error"], 0.02, atol=1e-4)
     rng = np.random.default_rng(0)

@@ -117,6 +117,22 @@ def distances_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
     return scene.compute_distance(q).numpy().astype(np.float64)
 
 
+def outward_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Signed distance [N] of each point to the mesh surface: + outside, along the closest
+    triangle's outward normal (outward: the winding that gives the mesh a positive volume;
+    needs no closed mesh, unlike a parity test)."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces)
+    scene = _scene(v, f)
+    q = o3d.core.Tensor(np.asarray(points, np.float32))
+    hit = scene.compute_closest_points(q)
+    closest = hit["points"].numpy().astype(np.float64)  # [N, 3]
+    tri = hit["primitive_ids"].numpy()
+    volume = np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6.0
+    n = face_normals(v, f)[tri] * (1.0 if volume >= 0 else -1.0)  # [N, 3]
+    diff = np.asarray(points, np.float64) - closest
+    return np.linalg.norm(diff, axis=1) * np.where(np.einsum("ij,ij->i", diff, n) < 0, -1.0, 1.0)
+
+
 def chamfer(
     rec_points: np.ndarray,  # [N, 3] samples of the reconstruction
     rec_vertices: np.ndarray,
