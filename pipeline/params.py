@@ -183,6 +183,7 @@ class FieldParams(Section):
     huber_delta: float | None = Field(None, gt=0)
     eikonal_weight: float | None = Field(None, ge=0)
     mask_weight: float | None = Field(None, ge=0)
+    diffuse_weight: float | None = Field(None, ge=0)
     # hash encoding
     n_levels: int | None = Field(None, ge=1, le=32)
     features_per_level: int | None = Field(None, ge=1, le=8)

@@ -18,7 +18,7 @@ from pipeline.field.encoding import HashGrid, encode_reference
 from pipeline.field.hull_init import fit_to_hull
 from pipeline.field.model import NeuSField
 from pipeline.field.render import OccupancyGrid, composite, march, sphere_bounds
-from pipeline.field.train import TrainView, train_field
+from pipeline.field.train import TrainView, train_field, with_diffuse_term
 from pipeline.field.views import ViewSet, camera_rays
 from pipeline.geometry import look_at_cam_from_world, make_transform
 from pipeline.params import FieldParams
@@ -355,3 +355,51 @@ def test_compiled_matches_eager():
         outs.append([sdf, grad, rgb, m.encoding.table.grad.clone()])
     for a, b in zip(*outs, strict=True):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+# ---------------------------------------------------------------- view dependence
+def test_opposite_normal_colour_and_the_diffuse_term():
+    m = randomised(PRESETS["quick"])
+    gen = torch.Generator().manual_seed(4)
+    x = torch.rand(300, 3, generator=gen) * 1.6 - 0.8
+    d = torch.nn.functional.normalize(torch.randn(300, 3, generator=gen), dim=1)
+    _, grad, rgb6 = m(x, d, opposite=True)
+    torch.testing.assert_close(rgb6[:, :3], m(x, d)[2])
+    n = torch.nn.functional.normalize(grad, dim=1)
+    torch.testing.assert_close(rgb6[:, 3:], m.color(x, n, -n), atol=1e-5, rtol=1e-4)
+    # the rendering-weighted mean |difference|; a dropped ray's samples do not count
+    w = torch.tensor([0.5, 0.25, 0.25, 1.0])
+    rgb = torch.zeros(4, 6)
+    rgb[:, 3:] = torch.tensor([0.2, 0.4, 0.0, 9.0])[:, None]
+    ok = torch.tensor([True, True, True, False])
+    cfg = replace(PRESETS["quick"], diffuse_weight=0.5)
+    out = with_diffuse_term(cfg, {"loss": torch.tensor(1.0)}, w, rgb, ok)
+    assert float(out["diffuse"]) == pytest.approx(0.2)
+    assert float(out["loss"]) == pytest.approx(1.1)
+
+
+def view_spread(model: NeuSField, n_dirs: int = 8) -> float:
+    """Mean std over view directions (each within 60 deg of looking straight at the
+    surface) of the colour at points on the learned sphere."""
+    gen = torch.Generator().manual_seed(5)
+    p = torch.nn.functional.normalize(torch.randn(400, 3, generator=gen), dim=1) * 0.56
+    with torch.no_grad():
+        _, grad, geo = model.sdf_grad(p)
+        n = torch.nn.functional.normalize(grad, dim=1)
+        cols = []
+        for _ in range(n_dirs):
+            d = -n + 0.6 * torch.nn.functional.normalize(torch.randn(400, 3, generator=gen), dim=1)
+            cols.append(model.color(p, n, torch.nn.functional.normalize(d, dim=1), geo))
+    return float(torch.stack(cols).std(0).mean())
+
+
+def test_diffuse_weight_makes_the_colour_view_independent(views):
+    """The sphere's texture is view independent; with the term the colour MLP keeps it so
+    (it ties what the mesh is coloured with to what the frames show)."""
+    kw = {"steps": 200, "log_every": 50}
+    free = train_field(views, unit_from_world(), FieldParams(preset="quick", **kw),
+                       progress=False)  # fmt: skip
+    tied = train_field(views, unit_from_world(),
+                       FieldParams(preset="quick", diffuse_weight=1.0, **kw), progress=False)
+    assert "diffuse" in tied.log[-1] and "diffuse" not in free.log[-1]
+    assert view_spread(tied.model) < 0.5 * view_spread(free.model)

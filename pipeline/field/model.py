@@ -213,10 +213,16 @@ class NeuSField(torch.nn.Module):
         return self._color_t(geo_feat.t(), normal.t(), view_dir.t()).t()
 
     def forward(
-        self, x: torch.Tensor, view_dir: torch.Tensor
+        self, x: torch.Tensor, view_dir: torch.Tensor, opposite: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Training evaluation: (sdf [N], grad [N, 3], rgb [N, 3]) with the fast gradient."""
+        """Training evaluation: (sdf [N], grad [N, 3], rgb [N, 3]) with the fast gradient.
+
+        opposite: rgb [N, 6], the colour seen along view_dir, then along the opposite of
+        the normal (the mesh's colour query; train.losses ties the two)."""
         out, grad = self._sdf_grad_t(x.t())
         sdf, geo = out.split([1, out.shape[0] - 1])
         rgb = self._color_t(geo, grad, view_dir.t())
+        if opposite:
+            n = grad / (grad.norm(dim=0, keepdim=True) + 1e-6)
+            rgb = torch.cat([rgb, self._color_t(geo, grad, -n)], 0)
         return sdf[0], grad.t(), rgb.t()

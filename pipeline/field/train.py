@@ -225,14 +225,15 @@ class _Trainer:
         return rays
 
     def _evaluate(self, x: torch.Tensor, dirs: torch.Tensor):
+        opposite = self.cfg.diffuse_weight > 0
         try:
-            return self.forward(x, dirs)
+            return self.forward(x, dirs, opposite)
         except Exception as err:  # torch.compile is optional: fall back to eager
             if self.forward is self.model:
                 raise
             warnings.warn(f"field: torch.compile failed, continuing eager ({err})", stacklevel=2)
             self.forward = self.model
-            return self.forward(x, dirs)
+            return self.forward(x, dirs, opposite)
 
     def train_step(self) -> dict:
         cfg, model = self.cfg, self.model
@@ -258,8 +259,12 @@ class _Trainer:
         inv_s = model.inv_s()
         alpha = neus_alpha(sdf, grad, dirs, inv_s,
                            2.0 / cfg.march_steps, cos_anneal)  # fmt: skip
-        acc = rgba_sums(composite(alpha, s.ray, n_rays), rgb, s.ray, n_rays)
-        row = self.optimize(losses(cfg, rays, s.ray_ok, acc, grad))
+        w = composite(alpha, s.ray, n_rays)
+        acc = rgba_sums(w, rgb[:, :3], s.ray, n_rays)
+        terms = losses(cfg, rays, s.ray_ok, acc, grad)
+        if rgb.shape[1] > 3:
+            terms = with_diffuse_term(cfg, terms, w, rgb, s.ray_ok[s.ray])
+        row = self.optimize(terms)
         if self.poses is not None:  # the largest correction so far (log / dvc plots)
             delta = self.poses.delta.detach()
             row["pose_rot_deg"] = math.degrees(float(delta[:, :3].norm(dim=1).max()))
@@ -325,6 +330,18 @@ def losses(cfg: FieldConfig, rays: dict, ray_ok: torch.Tensor, acc: torch.Tensor
     loss = rgb_loss + cfg.eikonal_weight * eik + cfg.mask_weight * mask_loss
     return {"loss": loss, "rgb_loss": rgb_loss, "eikonal": eik, "mask_loss": mask_loss,
             "mse": mse}  # fmt: skip
+
+
+def with_diffuse_term(cfg: FieldConfig, terms: dict, w: torch.Tensor, rgb: torch.Tensor,
+                      ok: torch.Tensor) -> dict:  # fmt: skip
+    """terms plus ``diffuse``: |colour along the ray - colour along -normal| [n] (rgb [n, 6])
+    averaged with the samples' rendering weights w [n] (fixed: it shapes colour and normals,
+    not where the surface is), times ``diffuse_weight`` in the loss. Without it the colour
+    MLP's view dependence explains what the geometry should (bumps on a flat face)."""
+    wk = w.detach() * ok
+    diff = (rgb[:, :3] - rgb[:, 3:]).abs().mean(1)  # [n]
+    term = (wk * diff).sum() / wk.sum().clamp(min=1e-6)
+    return {**terms, "loss": terms["loss"] + cfg.diffuse_weight * term, "diffuse": term}
 
 
 def train_field(
