@@ -26,12 +26,13 @@ class FieldConfig:
     eikonal_weight: float = 0.1
     mask_weight: float = 0.1
     # the colour seen along a ray vs the colour along the opposite normal (what the mesh is
-    # coloured with), L1 at the surface: view dependence costs this much (0: off). Free,
-    # it explains away what the geometry should (bumps on a flat face). 0.1 on the demo
-    # box's upright video (GT cameras): face maxima 1.56 -> 1.02 mm; DTU 37: held-out
-    # 13.3 -> 15.0 dB. 0.3 (and no view dependence at all) breaks DTU: floaters for the
-    # metal's highlights, 8.9 dB. Off in quick (per-video fields, tests): not measured.
-    diffuse_weight: float = 0.1
+    # coloured with), L1 at the surface: view dependence costs this much (0: off). One
+    # video: free view dependence explains away what the geometry should (bumps on flat
+    # sides); 0.1 took the demo box's upright field (GT cameras) from 1.56 to 1.02 mm
+    # side maxima, DTU 37 from 13.3 to 15.0 dB held out. Off by default: the demo's joint
+    # field got worse with it (Chamfer 0.19 -> 0.26 mm), its placements are lit
+    # differently and the colour needs the freedom; 0.3 broke DTU (8.9 dB, floaters).
+    diffuse_weight: float = 0.0
     # hash encoding
     n_levels: int = 12
     features_per_level: int = 2
@@ -96,7 +97,6 @@ PRESETS: dict[str, FieldConfig] = {
         max_rays_per_step=2048, cos_anneal_steps=100, occupancy_resolution=32,
         occupancy_update_every=50, occupancy_warmup_steps=100, hull_init_steps=60,
         inv_s_end=500.0, pose_refine_lr=0.0,  # a quick field's surface is too soft to pose by
-        diffuse_weight=0.0,
         log_every=20,
     ),  # fmt: skip
     # CPU: DTU at 800x600 in <= 20 min on 2 cores
@@ -108,7 +108,7 @@ PRESETS: dict[str, FieldConfig] = {
         hull_init_steps=500, inv_s_end=2000.0, pose_refine_lr=2e-4, pose_refine_from_step=1000,
         samples_per_step=2**18, max_rays_per_step=2**16, cos_anneal_steps=2000,
         occupancy_resolution=128, occupancy_update_every=16, occupancy_warmup_steps=500,
-        autocast="bf16", log_every=100, diffuse_weight=0.0,  # untried on a GPU
+        autocast="bf16", log_every=100,
     ),  # fmt: skip
 }
 
