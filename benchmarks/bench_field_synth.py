@@ -48,6 +48,7 @@ from pipeline.render.compare import (  # noqa: E402
     chamfer,
     face_normals,
     outward_distances,
+    outward_summary_mm,
     surface_colors,
     surface_samples,
     visible_from_cameras,
@@ -130,7 +131,6 @@ def main(argv: list[str] | None = None) -> int:
     vis_tri[gt_tri[vis]] = True
     rec_pts, _ = surface_samples(verts, faces, N_SAMPLES, seed=1)
     ch = chamfer(rec_pts, verts, faces, gt_pts[vis], gv, gf)
-    out_mm = outward_distances(rec_pts, gv, gf) * 1e3  # + where the mesh stands out
 
     # the NeuS2-style baseline colours: the same vertices queried looking straight down
     model = NeuSField.from_state(state).eval()
@@ -158,10 +158,8 @@ def main(argv: list[str] | None = None) -> int:
         "chamfer_mm": round(ch["chamfer"] * 1000, 4),
         "accuracy_mm": mm(ch["accuracy"]),
         "completeness_mm": mm(ch["completeness"]),
-        # the largest bumps set the extents: a box grows by about its sides' maxima
-        "outward_mm": {"median": round(float(np.median(out_mm)), 4),
-                       **{f"p{q}": round(float(np.percentile(out_mm, q)), 4) for q in (95, 99)},
-                       "max": round(float(out_mm.max()), 4)},  # fmt: skip
+        "outward_mm": {k: round(v, 4) for k, v in
+                       outward_summary_mm(outward_distances(rec_pts, gv, gf)).items()},
         "vertex_colour_error": col,
         "rerender_training_views": {k: rerender[k] for k in ("masked", "frame", "mask_iou_mean")},
         "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),

@@ -47,7 +47,12 @@ import numpy as np
 from pipeline.dimensions import upright_box
 from pipeline.errors import InputError
 from pipeline.geometry import decompose_similarity, transform_points, umeyama
-from pipeline.render.compare import distances_to_mesh, outward_distances, surface_samples
+from pipeline.render.compare import (
+    distances_to_mesh,
+    outward_distances,
+    outward_summary_mm,
+    surface_samples,
+)
 from pipeline.render.evaluate import EvalView, masked_target
 from pipeline.render.mesh_render import MeshRenderer
 from pipeline.render.metrics import ErrorSums, image_errors, mask_iou, summarize
@@ -187,11 +192,7 @@ def surface_metrics(
         "within_mm": within_m * 1e3,
         "completeness_within": float((comp <= within_m).mean()),
         "accuracy_within": float((acc <= within_m).mean()),
-        # how far the surface stands out of the truth: a box's extents exceed the truth by
-        # about the largest such bump on each side (a bias of the median: a scale error)
-        "outward_mm": {"median": float(np.median(signed) * 1e3),
-                       **{f"p{q}": float(np.percentile(signed, q) * 1e3) for q in (95, 99)},
-                       "max": float(signed.max() * 1e3)},  # fmt: skip
+        "outward_mm": outward_summary_mm(signed),  # how far it stands out of the truth
     }
 
 

@@ -218,7 +218,7 @@ class NeuSField(torch.nn.Module):
         """Training evaluation: (sdf [N], grad [N, 3], rgb [N, 3]) with the fast gradient.
 
         opposite: rgb [N, 6], the colour seen along view_dir, then along the opposite of
-        the normal (the mesh's colour query; train.losses ties the two)."""
+        the normal (the mesh's colour query; train.with_diffuse_term ties the two)."""
         out, grad = self._sdf_grad_t(x.t())
         sdf, geo = out.split([1, out.shape[0] - 1])
         rgb = self._color_t(geo, grad, view_dir.t())

@@ -133,6 +133,15 @@ def outward_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
     return np.linalg.norm(diff, axis=1) * np.where(np.einsum("ij,ij->i", diff, n) < 0, -1.0, 1.0)
 
 
+def outward_summary_mm(signed_m: np.ndarray) -> dict:
+    """median / p95 / p99 / max in mm of ``outward_distances`` (metres): a box's extents
+    exceed the truth by about the largest bump on each side; a biased median is a scale
+    error."""
+    d = np.asarray(signed_m, float) * 1e3
+    return {"median": float(np.median(d)), "p95": float(np.percentile(d, 95)),
+            "p99": float(np.percentile(d, 99)), "max": float(d.max())}  # fmt: skip
+
+
 def chamfer(
     rec_points: np.ndarray,  # [N, 3] samples of the reconstruction
     rec_vertices: np.ndarray,
