@@ -22,6 +22,7 @@ import open3d as o3d
 from pipeline.cameras import Intrinsics
 from pipeline.geometry import triangle_areas
 from pipeline.hull import project
+from pipeline.mesh.decimate import signed_volume
 from pipeline.synth.render import AMBIENT, DIFFUSE, LIGHT_DIR, lookup, rgba8
 from pipeline.synth.scene import TexturedMesh
 
@@ -127,8 +128,7 @@ def outward_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
     hit = scene.compute_closest_points(q)
     closest = hit["points"].numpy().astype(np.float64)  # [N, 3]
     tri = hit["primitive_ids"].numpy()
-    volume = np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6.0
-    n = face_normals(v, f)[tri] * (1.0 if volume >= 0 else -1.0)  # [N, 3]
+    n = face_normals(v, f)[tri] * (1.0 if signed_volume(v, f) >= 0 else -1.0)  # [N, 3]
     diff = np.asarray(points, np.float64) - closest
     return np.linalg.norm(diff, axis=1) * np.where(np.einsum("ij,ij->i", diff, n) < 0, -1.0, 1.0)
 
