@@ -117,3 +117,9 @@ def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     v, f = np.asarray(vertices, float), np.asarray(faces, np.int64)
     return 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]),
                                 axis=1)  # fmt: skip
+
+
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Enclosed volume (positive for outward winding)."""
+    v = np.asarray(vertices, np.float64)[np.asarray(faces)]  # [F, 3, 3]
+    return float(np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6.0)

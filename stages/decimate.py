@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.geometry import signed_volume
 from pipeline.io.atomic import write_json
 from pipeline.io.field import read_ply, write_ply
 from pipeline.mesh.decimate import (
     decimate,
     is_closed,
-    signed_volume,
     surface_distances_m,
     target_face_count,
 )

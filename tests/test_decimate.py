@@ -12,13 +12,12 @@ import pytest
 from pipeline.errors import ParamsError
 from pipeline.field.analytic import SphereField
 from pipeline.field.extract import extract_mesh
-from pipeline.geometry import make_transform
+from pipeline.geometry import make_transform, signed_volume
 from pipeline.io.atomic import read_json
 from pipeline.io.field import read_ply, write_ply
 from pipeline.mesh.decimate import (
     decimate,
     is_closed,
-    signed_volume,
     surface_distances_m,
     target_face_count,
 )

@@ -14,8 +14,9 @@ import open3d as o3d
 import pytest
 
 from pipeline.field.views import TrainView
+from pipeline.geometry import signed_volume
 from pipeline.io.capture import read_ground_truth
-from pipeline.mesh.decimate import decimate, is_closed, signed_volume
+from pipeline.mesh.decimate import decimate, is_closed
 from pipeline.render.compare import surface_colors
 from pipeline.render.mesh_render import MeshRenderer
 from pipeline.render.metrics import error_sums, masked_pixels

@@ -150,8 +150,3 @@ def surface_distances_m(
         out[name] = {"mean": float(d.mean()), "max": float(d.max())}
     return out
 
-
-def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Enclosed volume (positive for outward winding)."""
-    v = np.asarray(vertices, np.float64)[np.asarray(faces)]  # [F, 3, 3]
-    return float(np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6.0)

@@ -20,9 +20,8 @@ import numpy as np
 import open3d as o3d
 
 from pipeline.cameras import Intrinsics
-from pipeline.geometry import triangle_areas
+from pipeline.geometry import signed_volume, triangle_areas
 from pipeline.hull import project
-from pipeline.mesh.decimate import signed_volume
 from pipeline.synth.render import AMBIENT, DIFFUSE, LIGHT_DIR, lookup, rgba8
 from pipeline.synth.scene import TexturedMesh
 

@@ -33,8 +33,8 @@ import open3d as o3d
 from tqdm import tqdm
 
 from pipeline.field.views import TrainView
+from pipeline.geometry import signed_volume
 from pipeline.hull import project
-from pipeline.mesh.decimate import signed_volume
 from pipeline.synth.render import lookup
 from pipeline.texture.atlas import TexelSurface
 
