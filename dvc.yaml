@@ -103,6 +103,7 @@ stages:
         - pipeline/field/model.py
         - pipeline/field/render.py
         - pipeline/field/train.py
+        - pipeline/field/losses.py
         - pipeline/field/views.py
         - pipeline/field/hull_init.py
         - pipeline/hull.py

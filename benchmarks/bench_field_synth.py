@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -89,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="field overrides (pipeline/field/config.py keys), e.g. sh_degree=4")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks/results/field_synth.json")
+    p.add_argument("--keep-mesh", type=Path, default=None, help="copy the partial mesh here")
     args = p.parse_args(argv)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     with tempfile.TemporaryDirectory(prefix="bench_field_synth_") as tmp:
@@ -114,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
         mesh_s = time.perf_counter() - t0
         field_metrics, mesh_metrics = read_json(outs["metrics"]), read_json(mesh_out["metrics"])
         verts, faces, colors = read_ply(mesh_out["mesh"])
+        if args.keep_mesh is not None:
+            shutil.copyfile(mesh_out["mesh"], args.keep_mesh)
         state, info = read_field(outs["field"])
         views, _, _ = field_stage.load_views(*(ws.inputs[k] for k in ("frames", "sfm", "marker",
                                                                         "masks")))  # fmt: skip
@@ -160,6 +164,8 @@ def main(argv: list[str] | None = None) -> int:
         "completeness_mm": mm(ch["completeness"]),
         "outward_mm": {k: round(v, 4) for k, v in
                        outward_summary_mm(outward_distances(rec_pts, gv, gf)).items()},
+        # axis-aligned extents in the object's own frame (a box: its sides), both meshes
+        "object_frame_extents_mm": object_frame_extents_mm(gt, args.video, verts),
         "vertex_colour_error": col,
         "rerender_training_views": {k: rerender[k] for k in ("masked", "frame", "mask_iou_mean")},
         "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
@@ -172,6 +178,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"wrote {args.out}: Chamfer {report['chamfer_mm']:.3f} mm (accuracy {acc:.3f}, "
           f"completeness {comp:.3f}), colour MAE opposite-normal {opp:.4f} vs fixed {fix:.4f}")
     return 0
+
+
+def object_frame_extents_mm(gt, video: str, verts: np.ndarray) -> dict:
+    """{"reconstruction", "truth"}: max - min of each object-frame axis in mm. The video's
+    table cuts the reconstruction's bottom, so its last axis (up) is the visible height."""
+    object_from_world = np.linalg.inv(gt.videos[video].world_from_object)
+    truth = gt.object_mesh().vertices
+    rec = transform_points(object_from_world, verts)
+    return {name: [round(float(e) * 1000, 3) for e in v.max(0) - v.min(0)]
+            for name, v in (("reconstruction", rec), ("truth", truth))}  # fmt: skip
 
 
 if __name__ == "__main__":

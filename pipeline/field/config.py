@@ -26,13 +26,27 @@ class FieldConfig:
     eikonal_weight: float = 0.1
     mask_weight: float = 0.1
     # the colour seen along a ray vs the colour along the opposite normal (what the mesh is
-    # coloured with), L1 at the surface: view dependence costs this much (0: off). One
-    # video: free view dependence explains away what the geometry should (bumps on flat
-    # sides); 0.1 took the demo box's upright field (GT cameras) from 1.56 to 1.02 mm
-    # side maxima, DTU 37 from 13.3 to 15.0 dB held out. Off by default: the demo's joint
-    # field got worse with it (Chamfer 0.19 -> 0.26 mm), its placements are lit
-    # differently and the colour needs the freedom; 0.3 broke DTU (8.9 dB, floaters).
-    diffuse_weight: float = 0.0
+    # coloured with), L1 at the surface: view dependence costs this much (0: off). Free
+    # view dependence explains away what the geometry should (bumps on flat sides): 0.1
+    # took the demo box's upright field (GT cameras) from 1.56 to 1.02 mm side maxima and
+    # DTU 37 from 13.3 to 15.0 dB held out; 0.3 broke DTU (8.9 dB, floaters). A joint field
+    # needs appearance_dim with it (its placements are lit differently): without codes
+    # the demo's joint Chamfer went 0.19 -> 0.26 mm, with 8 it is 0.22 (and 0.34 -> 0.20
+    # on a second run). Off in the quick preset (its per-video fields only register).
+    diffuse_weight: float = 0.1
+    # normal smoothness: 1 - cos between the SDF normals at near-surface samples (drawn by
+    # rendering weight) and at points curvature_eps_unit away along their tangent plane
+    # (PermutoSDF / Neuralangelo's curvature term; 0: off). Measured against the ripples
+    # on the demo box's flat sides, 0.3 did not help (p99 outward 0.53 -> 0.89 mm,
+    # Chamfer 0.15 -> 0.19 mm): off by default.
+    curvature_weight: float = 0.0
+    curvature_eps_unit: float = 0.01
+    curvature_samples: int = 4096
+    # a learned code per video fed to the colour MLP (NeRF-W's appearance embedding; 0:
+    # off): the placements of a capture are lit differently (the object is turned over
+    # under a fixed light), which otherwise only the view dependence can absorb. The mesh
+    # is coloured with the reference video's code.
+    appearance_dim: int = 8
     # hash encoding
     n_levels: int = 12
     features_per_level: int = 2
@@ -97,6 +111,7 @@ PRESETS: dict[str, FieldConfig] = {
         max_rays_per_step=2048, cos_anneal_steps=100, occupancy_resolution=32,
         occupancy_update_every=50, occupancy_warmup_steps=100, hull_init_steps=60,
         inv_s_end=500.0, pose_refine_lr=0.0,  # a quick field's surface is too soft to pose by
+        diffuse_weight=0.0, appearance_dim=0,  # the per-video fields: registration only
         log_every=20,
     ),  # fmt: skip
     # CPU: DTU at 800x600 in <= 20 min on 2 cores

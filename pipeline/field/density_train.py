@@ -1,7 +1,7 @@
 """train_density_field: fit a DensityField (NeRF) to masked views, deterministic on CPU.
 
 The NeuS trainer's pieces, a volume density instead of an SDF: the same views, ray
-batches, occupancy-grid marching (render.march) and losses (train.losses: colour on
+batches, occupancy-grid marching (render.march) and losses (losses.losses: colour on
 mask pixels against the premultiplied target, mask BCE on opacity; no eikonal: a
 density has no gradient constraint). Opacity of a sample: alpha = 1 - exp(-sigma dt)
 with dt the march spacing. After warm-up the occupancy grid is re-derived from the
@@ -21,16 +21,15 @@ from tqdm import tqdm
 
 from pipeline.field.config import FieldConfig, resolve_preset
 from pipeline.field.density import DensityField
+from pipeline.field.losses import losses, rgba_sums
 from pipeline.field.render import OccupancyGrid, composite, march
 from pipeline.field.train import (
     TrainResult,
     _Trainer,
     active_levels,
     flushed_denormals,
-    losses,
     lr_factor,
     pick_device,
-    rgba_sums,
 )
 from pipeline.field.views import TrainView, ViewSet
 from pipeline.params import FieldParams

@@ -40,9 +40,10 @@ def sh_encode(d: torch.Tensor, degree: int = 4) -> torch.Tensor:
 
 
 class NeuSField(torch.nn.Module):
-    def __init__(self, cfg: FieldConfig):
+    def __init__(self, cfg: FieldConfig, n_videos: int = 1):
         super().__init__()
         self.cfg = cfg
+        self.n_videos = int(n_videos)
         self.encoding = HashGrid(
             cfg.n_levels, cfg.features_per_level, cfg.log2_table_size,
             cfg.base_resolution, cfg.max_resolution,
@@ -54,7 +55,10 @@ class NeuSField(torch.nn.Module):
         )
         self.sdf_out = torch.nn.Linear(h, 1 + g)
         dir_dim = cfg.sh_degree**2 if cfg.dir_encoding == "sh" else 3
-        cdims = [g + 3 + dir_dim] + [cfg.color_hidden_dim] * cfg.color_hidden_layers
+        a = cfg.appearance_dim
+        cdims = [g + 3 + dir_dim + a] + [cfg.color_hidden_dim] * cfg.color_hidden_layers
+        # one appearance code per video [V, A] (zeros: the videos start alike)
+        self.appearance = torch.nn.Parameter(torch.zeros(self.n_videos, a)) if a else None
         self.color_layers = torch.nn.ModuleList(
             torch.nn.Linear(a, b) for a, b in zip(cdims[:-1], cdims[1:], strict=True)
         )
@@ -71,7 +75,8 @@ class NeuSField(torch.nn.Module):
     @classmethod
     def from_state(cls, state: dict) -> NeuSField:
         """The trained model of a ``train_field`` state / checkpoint dict."""
-        model = cls(FieldConfig(**state["config"]))
+        code = state["model"].get("appearance")  # [V, A]: one code per video trained on
+        model = cls(FieldConfig(**state["config"]), 1 if code is None else code.shape[0])
         model.load_state_dict(state["model"])
         return model
 
@@ -159,11 +164,18 @@ class NeuSField(torch.nn.Module):
         grad = vx + self.encoding.grad_t(ctx, g)  # [3, N]
         return out.float(), grad
 
-    def _color_t(self, geo: torch.Tensor, grad: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
-        """rgb [3, N] from geo features [G, N], SDF gradients [3, N], view dirs [3, N]."""
+    def _color_t(self, geo: torch.Tensor, grad: torch.Tensor, dt: torch.Tensor,
+                 video: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+        """rgb [3, N] from geo features [G, N], SDF gradients [3, N], view dirs [3, N] and
+        the samples' video indices [N] (None: the reference video, 0)."""
         n = grad / (grad.norm(dim=0, keepdim=True) + 1e-6)
         d = sh_encode(dt.t(), self.cfg.sh_degree).t() if self.cfg.dir_encoding == "sh" else dt
-        h = torch.cat([geo.to(n.dtype), n, d.to(n.dtype)], 0)  # [G + 3 + D, N]
+        parts = [geo.to(n.dtype), n, d.to(n.dtype)]
+        if self.cfg.appearance_dim:
+            code = self.appearance[0, :, None].expand(-1, n.shape[1]) if video is None else (
+                self.appearance.index_select(0, video).t())  # fmt: skip
+            parts.append(code.to(n.dtype))
+        h = torch.cat(parts, 0)  # [G + 3 + D + A, N]
         for lin in self.color_layers:
             h = F.relu(torch.addmm(lin.bias[:, None], lin.weight, h))
         return torch.sigmoid(torch.addmm(self.color_out.bias[:, None], self.color_out.weight, h)
@@ -205,24 +217,29 @@ class NeuSField(torch.nn.Module):
         normal: torch.Tensor,
         view_dir: torch.Tensor,
         geo_feat: torch.Tensor | None = None,
+        video: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """rgb [N, 3] in [0, 1]; view_dir: unit direction the ray travels (camera -> point)."""
+        """rgb [N, 3] in [0, 1]; view_dir: unit direction the ray travels (camera -> point);
+        video [N]: whose appearance (None: the reference video's, what the mesh shows)."""
         if geo_feat is None:
             xt = x.t()
             geo_feat = self._mlp_t(xt, self.encoding.encode(xt)[0])[0][1:].float().t()
-        return self._color_t(geo_feat.t(), normal.t(), view_dir.t()).t()
+        return self._color_t(geo_feat.t(), normal.t(), view_dir.t(), video).t()
 
     def forward(
-        self, x: torch.Tensor, view_dir: torch.Tensor, opposite: bool = False
+        self, x: torch.Tensor, view_dir: torch.Tensor, opposite: bool = False,
+        video: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Training evaluation: (sdf [N], grad [N, 3], rgb [N, 3]) with the fast gradient.
 
         opposite: rgb [N, 6], the colour seen along view_dir, then along the opposite of
-        the normal (the mesh's colour query; train.with_diffuse_term ties the two)."""
+        the normal (the mesh's colour query; losses.with_diffuse_term ties the two).
+        video [N]: each sample's video (its appearance code; None: the reference's).
+        """
         out, grad = self._sdf_grad_t(x.t())
         sdf, geo = out.split([1, out.shape[0] - 1])
-        rgb = self._color_t(geo, grad, view_dir.t())
+        rgb = self._color_t(geo, grad, view_dir.t(), video)
         if opposite:
             n = grad / (grad.norm(dim=0, keepdim=True) + 1e-6)
-            rgb = torch.cat([rgb, self._color_t(geo, grad, -n)], 0)
+            rgb = torch.cat([rgb, self._color_t(geo, grad, -n, video)], 0)
         return sdf[0], grad.t(), rgb.t()

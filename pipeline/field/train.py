@@ -19,17 +19,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import torch.nn.functional as F  # noqa: N812
 from tqdm import tqdm
 
 from pipeline.errors import InputError, ReconstructionError
 from pipeline.field.config import FieldConfig, config_dict, resolve_preset
 from pipeline.field.hull_init import fit_to_hull, strict_hull
+from pipeline.field.losses import losses, rgba_sums, with_curvature_term, with_diffuse_term
 from pipeline.field.model import NeuSField
 from pipeline.field.poses import VideoPoses, linearised_sdf
 from pipeline.field.render import (
     OccupancyGrid,
-    accumulate,
     composite,
     march,
     neus_alpha,
@@ -101,7 +100,7 @@ class _Trainer:
         self.views = ViewSet(views, unit_from_world, dev, fc.band_px)
         with torch.random.fork_rng(devices=[]):  # model init from the seed, caller's RNG intact
             torch.manual_seed(seed)
-            self.model = NeuSField(fc).to(dev)
+            self.model = NeuSField(fc, len(self.views.video_names)).to(dev)
         self.opt = make_optimizer(self.model, fc, dev)
         self.grid = OccupancyGrid(fc.occupancy_resolution, occ_init, fc.occupancy_dilate, dev)
         self.hull = None
@@ -224,16 +223,16 @@ class _Trainer:
                                                                  rays["video"])  # fmt: skip
         return rays
 
-    def _evaluate(self, x: torch.Tensor, dirs: torch.Tensor):
+    def _evaluate(self, x: torch.Tensor, dirs: torch.Tensor, video: torch.Tensor | None):
         opposite = self.cfg.diffuse_weight > 0
         try:
-            return self.forward(x, dirs, opposite)
+            return self.forward(x, dirs, opposite, video)
         except Exception as err:  # torch.compile is optional: fall back to eager
             if self.forward is self.model:
                 raise
             warnings.warn(f"field: torch.compile failed, continuing eager ({err})", stacklevel=2)
             self.forward = self.model
-            return self.forward(x, dirs, opposite)
+            return self.forward(x, dirs, opposite, video)
 
     def train_step(self) -> dict:
         cfg, model = self.cfg, self.model
@@ -245,9 +244,14 @@ class _Trainer:
                   cfg.samples_per_step, rays["mask"] > 0.5, cfg.explore_samples)  # fmt: skip
         n = s.ray.numel()
         self.samples_per_ray = 0.9 * self.samples_per_ray + 0.1 * max(n / n_rays, 0.5)
-        x, dirs = (pad_to(cfg.samples_per_step, s.x, s.dirs) if cfg.compile else (s.x, s.dirs))
+        video = rays["video"][s.ray] if cfg.appearance_dim else None  # [n]
+        if cfg.compile:  # padded bucket
+            x, dirs = pad_to(cfg.samples_per_step, s.x, s.dirs)
+            video = None if video is None else pad_to(cfg.samples_per_step, video)[0]
+        else:
+            x, dirs = s.x, s.dirs
         with torch.autocast(self.dev.type, self.amp_dtype, enabled=self.use_amp):
-            sdf, grad, rgb = self._evaluate(x, dirs)
+            sdf, grad, rgb = self._evaluate(x, dirs, video)
         if len(x) > n:  # padded bucket
             sdf, grad, rgb = sdf[:n], grad[:n], rgb[:n]
         sdf, grad, rgb = sdf.float(), grad.float(), rgb.float()
@@ -264,6 +268,8 @@ class _Trainer:
         terms = losses(cfg, rays, s.ray_ok, acc, grad)
         if rgb.shape[1] > 3:
             terms = with_diffuse_term(cfg, terms, w, rgb, s.ray_ok[s.ray])
+        if cfg.curvature_weight > 0:
+            terms = with_curvature_term(cfg, terms, model, s.x, grad, w * s.ray_ok[s.ray], self.gen)
         row = self.optimize(terms)
         if self.poses is not None:  # the largest correction so far (log / dvc plots)
             delta = self.poses.delta.detach()
@@ -294,54 +300,6 @@ class _Trainer:
         row = {k: float(v.detach()) for k, v in terms.items()}
         row["psnr"] = -10.0 * math.log10(max(row.pop("mse"), 1e-10))
         return row
-
-
-def rgba_sums(w: torch.Tensor, rgb: torch.Tensor, ray: torch.Tensor, n_rays: int) -> torch.Tensor:
-    """Per-ray composited colour and opacity [R, 4] from sample weights w [n], rgb [n, 3]."""
-    return accumulate(w, torch.cat([rgb, torch.ones_like(w[:, None])], -1), ray, n_rays)
-
-
-def losses(cfg: FieldConfig, rays: dict, ray_ok: torch.Tensor, acc: torch.Tensor,
-           grad: torch.Tensor) -> dict[str, torch.Tensor]:  # fmt: skip
-    """Colour (mask pixels), eikonal and mask BCE terms from per-ray sums acc [R, 4]
-    (rgb, opacity) and the samples' SDF gradients grad [n, 3]."""
-    opacity = acc[:, 3]
-    col = ray_ok & (rays["mask"] > 0.5)
-    # Colour loss on mask pixels with the target as background: colour says where along
-    # the ray the surface is and what colour it has, the mask loss alone sets opacity (a
-    # black background would push the opacity out past the silhouette).
-    target = rays["rgb"][col]  # [r, 3]
-    err = acc[col, :3] - opacity[col, None] * target
-    zero = acc.sum() * 0.0  # keeps the graph when a term has no elements
-    if not err.numel():
-        rgb_loss, mse = zero, zero + float("nan")
-    elif cfg.rgb_loss == "huber":
-        rgb_loss = F.huber_loss(err, torch.zeros_like(err), delta=cfg.huber_delta)
-    else:
-        rgb_loss = err.abs().mean()
-    if err.numel():
-        mse = (err.detach() ** 2).mean()
-    gt = grad.t()  # [3, n]: the contiguous layout the model produced
-    eik = ((gt.square().sum(0).sqrt() - 1.0) ** 2).mean() if grad.numel() else zero
-    mk = ray_ok & rays["has_mask"]
-    o = opacity[mk].clamp(1e-4, 1.0 - 1e-4)
-    m = rays["mask"][mk]  # BCE by hand: a NaN must reach the finiteness check
-    mask_loss = -(m * o.log() + (1 - m) * (1 - o).log()).mean() if o.numel() else zero
-    loss = rgb_loss + cfg.eikonal_weight * eik + cfg.mask_weight * mask_loss
-    return {"loss": loss, "rgb_loss": rgb_loss, "eikonal": eik, "mask_loss": mask_loss,
-            "mse": mse}  # fmt: skip
-
-
-def with_diffuse_term(cfg: FieldConfig, terms: dict, w: torch.Tensor, rgb: torch.Tensor,
-                      ok: torch.Tensor) -> dict:  # fmt: skip
-    """terms plus ``diffuse``: |colour along the ray - colour along -normal| [n] (rgb [n, 6])
-    averaged with the samples' rendering weights w [n] (fixed: it shapes colour and normals,
-    not where the surface is), times ``diffuse_weight`` in the loss. Without it the colour
-    MLP's view dependence explains what the geometry should (bumps on a flat face)."""
-    wk = w.detach() * ok
-    diff = (rgb[:, :3] - rgb[:, 3:]).abs().mean(1)  # [n]
-    term = (wk * diff).sum() / wk.sum().clamp(min=1e-6)
-    return {**terms, "loss": terms["loss"] + cfg.diffuse_weight * term, "diffuse": term}
 
 
 def train_field(
@@ -393,7 +351,7 @@ def _train(views, unit_from_world, cfg, occupancy_init, device, resume, init_mod
     unit_from_world = np.asarray(unit_from_world, float)
     tr = _Trainer(views, unit_from_world, fc, seed, dev, occupancy_init)
     if init_model_state is not None:
-        tr.model.load_state_dict(init_model_state)
+        tr.model.load_state_dict(with_video_codes(init_model_state, tr.model.n_videos))
     if resume is not None:
         tr.load(resume)
     elif init_model_state is None and occupancy_init is not None:
@@ -417,3 +375,13 @@ def _train(views, unit_from_world, cfg, occupancy_init, device, resume, init_mod
     tr.model.eval()
     return TrainResult(tr.model, unit_from_world, tr.log, tr.state(), tr.grid,
                        tr.video_corrections(unit_from_world))
+
+
+def with_video_codes(state: dict, n_videos: int) -> dict:
+    """A model state (a warm start: the reference video's own field) with its appearance
+    code repeated for each of n_videos (every video starts with the reference's look)."""
+    code = state.get("appearance")
+    if code is None or code.shape[0] == n_videos:
+        return state
+    return {**state, "appearance": code[:1].repeat(n_videos, 1)}
+
