@@ -184,9 +184,6 @@ class FieldParams(Section):
     eikonal_weight: float | None = Field(None, ge=0)
     mask_weight: float | None = Field(None, ge=0)
     diffuse_weight: float | None = Field(None, ge=0)
-    curvature_weight: float | None = Field(None, ge=0)
-    curvature_eps_unit: float | None = Field(None, gt=0)
-    curvature_samples: int | None = Field(None, ge=1)
     appearance_dim: int | None = Field(None, ge=0)
     # hash encoding
     n_levels: int | None = Field(None, ge=1, le=32)

@@ -13,11 +13,10 @@ import torch
 
 from pipeline.cameras import Intrinsics
 from pipeline.errors import ReconstructionError
-from pipeline.field.analytic import BoxField, SphereField
 from pipeline.field.config import OVERRIDABLE, PRESETS, FieldConfig, resolve_preset
 from pipeline.field.encoding import HashGrid, encode_reference
 from pipeline.field.hull_init import fit_to_hull
-from pipeline.field.losses import with_curvature_term, with_diffuse_term
+from pipeline.field.losses import with_diffuse_term
 from pipeline.field.model import NeuSField
 from pipeline.field.render import OccupancyGrid, composite, march, sphere_bounds
 from pipeline.field.train import TrainView, train_field, with_video_codes
@@ -407,57 +406,10 @@ def test_diffuse_weight_makes_the_colour_view_independent(views):
     assert view_spread(tied.model) < 0.5 * view_spread(free.model)
 
 
-# ---------------------------------------------------------------- curvature
-def test_curvature_term_on_analytic_shapes():
-    """Sphere of radius 0.5: a tangent step eps turns the normal by atan(eps / 0.5), so the
-    term is 1 - cos of that; a box face is flat (0). Samples are drawn by weight: the
-    zero-weight ones (near the sphere's centre, or on the box's edges) never count."""
-    cfg = replace(PRESETS["quick"], curvature_weight=2.0, curvature_eps_unit=0.1,
-                  curvature_samples=64)  # fmt: skip
-    gen = torch.Generator().manual_seed(6)
-    x = torch.nn.functional.normalize(torch.randn(200, 3, generator=gen), dim=1) * 0.5
-    x[:100] *= 0.1  # near the centre: normals swing by much more there
-    w = torch.ones(200)
-    w[:100] = 0.0
-    sphere = SphereField(0.5)
-    _, grad, _ = sphere.sdf_grad(x)
-    out = with_curvature_term(cfg, {"loss": torch.tensor(1.0)}, sphere, x, grad, w, gen)
-    expected = 1.0 - np.cos(np.arctan(0.1 / 0.5))
-    assert float(out["curvature"]) == pytest.approx(expected, rel=1e-4)
-    assert float(out["loss"]) == pytest.approx(1.0 + 2.0 * expected, rel=1e-4)
-    box = BoxField((0.5, 0.5, 0.5))
-    x = torch.rand(200, 3, generator=gen) * 0.6 - 0.3
-    x[:, 2] = 0.5  # on the top face, at least 0.2 from its edges
-    x[:100, :2] = 0.5  # on an edge
-    _, grad, _ = box.sdf_grad(x)
-    out = with_curvature_term(cfg, {"loss": torch.tensor(1.0)}, box, x, grad, w, gen)
-    assert float(out["curvature"]) == pytest.approx(0.0, abs=1e-6)
-
-
-def test_curvature_term_gradient_flattens_a_rough_field():
-    """Descending only the term smooths a randomised (rough) field's normals."""
-    cfg = replace(PRESETS["quick"], curvature_weight=1.0, curvature_samples=512)
-    m = randomised(cfg)
-    gen = torch.Generator().manual_seed(7)
-    x = torch.rand(512, 3, generator=gen) * 1.2 - 0.6
-    opt = torch.optim.Adam(m.parameters(), lr=1e-3)
-    first = None
-    for _ in range(30):
-        _, grad, _ = m.sdf_grad(x)
-        out = with_curvature_term(cfg, {"loss": torch.zeros(())}, m, x, grad,
-                                  torch.ones(512), gen)  # fmt: skip
-        first = float(out["curvature"].detach()) if first is None else first
-        opt.zero_grad()
-        out["loss"].backward()
-        opt.step()
-    assert float(out["curvature"].detach()) < 0.5 * first
-
-
-
 # ---------------------------------------------------------------- appearance codes
 def test_appearance_codes_per_video():
-    """Codes: None is the reference video's (0); another video's code changes the colour;
-    a warm start repeats the reference's code for every video."""
+    """Codes: another video's code changes the colour; None is the mean code; a warm
+    start repeats the reference's code for every video."""
     cfg = replace(PRESETS["quick"], appearance_dim=4)
     m = NeuSField(cfg, n_videos=2)
     with torch.no_grad():
@@ -466,8 +418,10 @@ def test_appearance_codes_per_video():
     x = torch.rand(100, 3, generator=gen) * 1.2 - 0.6
     d = torch.nn.functional.normalize(torch.randn(100, 3, generator=gen), dim=1)
     zero, one = torch.zeros(100, dtype=torch.long), torch.ones(100, dtype=torch.long)
-    torch.testing.assert_close(m(x, d)[2], m(x, d, video=zero)[2])
     assert float((m(x, d, video=one)[2] - m(x, d, video=zero)[2]).abs().mean()) > 1e-3
+    mean = NeuSField(cfg, n_videos=1)
+    mean.load_state_dict({**m.state_dict(), "appearance": m.appearance.mean(0, keepdim=True)})
+    torch.testing.assert_close(m(x, d)[2], mean(x, d, video=zero)[2])
     n = torch.nn.functional.normalize(m(x, d)[1], dim=1)
     torch.testing.assert_close(m(x, d, opposite=True, video=one)[2][:, 3:],
                                m.color(x, n, -n, video=one), atol=1e-5, rtol=1e-4)  # fmt: skip
@@ -480,7 +434,8 @@ def test_appearance_codes_per_video():
 
 def test_appearance_codes_absorb_a_video_lit_differently(views):
     """Half the views (a second video) see the sphere 40 % darker. With codes the reference
-    video's colour stays the texture's and the other code carries the dimming."""
+    video's colour stays the texture's, the other code carries the dimming, and the mean
+    code (the mesh's colour) lies in between."""
     dark = []
     for v in views[1::2]:
         img = v.image.astype(np.float32)
@@ -499,10 +454,12 @@ def test_appearance_codes_absorb_a_video_lit_differently(views):
     with torch.no_grad():
         _, grad, geo = m.sdf_grad(p)
         n = torch.nn.functional.normalize(grad, dim=1)
-        ref = m.color(p, n, -n, geo)
+        ref = m.color(p, n, -n, geo, video=torch.zeros(400, dtype=torch.long))
         other = m.color(p, n, -n, geo, video=torch.ones(400, dtype=torch.long))
+        mesh = m.color(p, n, -n, geo)  # the mean code: between the two lightings
     truth = torch.from_numpy(sphere_texture(p_world).astype(np.float32))
     ratio = float(other.sum() / ref.sum())
     err = float((ref - truth).abs().mean())
     assert 0.5 < ratio < 0.72
+    assert 0.7 < float(mesh.sum() / ref.sum()) < 0.92
     assert err < 0.09  # measured: 0.075; without codes 0.17; one undimmed video 0.057

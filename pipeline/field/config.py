@@ -34,18 +34,11 @@ class FieldConfig:
     # the demo's joint Chamfer went 0.19 -> 0.26 mm, with 8 it is 0.22 (and 0.34 -> 0.20
     # on a second run). Off in the quick preset (its per-video fields only register).
     diffuse_weight: float = 0.1
-    # normal smoothness: 1 - cos between the SDF normals at near-surface samples (drawn by
-    # rendering weight) and at points curvature_eps_unit away along their tangent plane
-    # (PermutoSDF / Neuralangelo's curvature term; 0: off). Measured against the ripples
-    # on the demo box's flat sides, 0.3 did not help (p99 outward 0.53 -> 0.89 mm,
-    # Chamfer 0.15 -> 0.19 mm): off by default.
-    curvature_weight: float = 0.0
-    curvature_eps_unit: float = 0.01
-    curvature_samples: int = 4096
     # a learned code per video fed to the colour MLP (NeRF-W's appearance embedding; 0:
     # off): the placements of a capture are lit differently (the object is turned over
     # under a fixed light), which otherwise only the view dependence can absorb. The mesh
-    # is coloured with the reference video's code.
+    # is coloured with the mean code (an average lighting: on the demo's frames of both
+    # videos its vertex colours score 21.2 dB masked, the reference's code 19.8 dB).
     appearance_dim: int = 8
     # hash encoding
     n_levels: int = 12

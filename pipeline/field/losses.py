@@ -1,6 +1,5 @@
 """The NeuS training losses: colour, eikonal and mask terms from per-ray sums, plus the
-optional regularisers (diffuse: view dependence costs; curvature: normal smoothness).
-Each ``with_*`` takes the terms so far and returns them with its own added."""
+diffuse term (view dependence costs), which takes the terms so far and adds its own."""
 
 from __future__ import annotations
 
@@ -8,7 +7,6 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 
 from pipeline.field.config import FieldConfig
-from pipeline.field.model import NeuSField
 from pipeline.field.render import accumulate
 
 
@@ -58,23 +56,3 @@ def with_diffuse_term(cfg: FieldConfig, terms: dict, w: torch.Tensor, rgb: torch
     diff = (rgb[:, :3] - rgb[:, 3:]).abs().mean(1)  # [n]
     term = (wk * diff).sum() / wk.sum().clamp(min=1e-6)
     return {**terms, "loss": terms["loss"] + cfg.diffuse_weight * term, "diffuse": term}
-
-
-def with_curvature_term(cfg: FieldConfig, terms: dict, model: NeuSField, x: torch.Tensor,
-                        grad: torch.Tensor, w: torch.Tensor,
-                        gen: torch.Generator) -> dict:  # fmt: skip
-    """terms plus ``curvature``: mean 1 - cos(n(x), n(x + eps t)) over up to
-    ``curvature_samples`` samples x [n, 3] drawn by rendering weight w [n] (the surface),
-    t a random unit tangent at x (grad [n, 3]: a step along the normal would only test the
-    eikonal), times ``curvature_weight`` in the loss."""
-    wk = w.detach().float()
-    if not bool((wk > 0).any()):
-        return {**terms, "curvature": terms["loss"] * 0.0}
-    k = min(cfg.curvature_samples, int((wk > 0).sum()))
-    idx = torch.multinomial(wk, k, replacement=False, generator=gen)  # [k]
-    n0 = F.normalize(grad[idx], dim=1)  # [k, 3]
-    r = torch.randn(k, 3, generator=gen, device=x.device)
-    t = F.normalize(r - (r * n0.detach()).sum(1, keepdim=True) * n0.detach(), dim=1)
-    _, g1, _ = model.sdf_grad(x[idx].detach() + cfg.curvature_eps_unit * t)
-    term = (1.0 - (n0 * F.normalize(g1, dim=1)).sum(1)).mean()
-    return {**terms, "loss": terms["loss"] + cfg.curvature_weight * term, "curvature": term}

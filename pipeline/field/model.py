@@ -167,12 +167,12 @@ class NeuSField(torch.nn.Module):
     def _color_t(self, geo: torch.Tensor, grad: torch.Tensor, dt: torch.Tensor,
                  video: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
         """rgb [3, N] from geo features [G, N], SDF gradients [3, N], view dirs [3, N] and
-        the samples' video indices [N] (None: the reference video, 0)."""
+        the samples' video indices [N] (None: the mean of the videos' codes)."""
         n = grad / (grad.norm(dim=0, keepdim=True) + 1e-6)
         d = sh_encode(dt.t(), self.cfg.sh_degree).t() if self.cfg.dir_encoding == "sh" else dt
         parts = [geo.to(n.dtype), n, d.to(n.dtype)]
         if self.cfg.appearance_dim:
-            code = self.appearance[0, :, None].expand(-1, n.shape[1]) if video is None else (
+            code = self.appearance.mean(0)[:, None].expand(-1, n.shape[1]) if video is None else (
                 self.appearance.index_select(0, video).t())  # fmt: skip
             parts.append(code.to(n.dtype))
         h = torch.cat(parts, 0)  # [G + 3 + D + A, N]
@@ -220,7 +220,7 @@ class NeuSField(torch.nn.Module):
         video: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """rgb [N, 3] in [0, 1]; view_dir: unit direction the ray travels (camera -> point);
-        video [N]: whose appearance (None: the reference video's, what the mesh shows)."""
+        video [N]: whose appearance (None: the videos' mean, what the mesh shows)."""
         if geo_feat is None:
             xt = x.t()
             geo_feat = self._mlp_t(xt, self.encoding.encode(xt)[0])[0][1:].float().t()
@@ -234,7 +234,7 @@ class NeuSField(torch.nn.Module):
 
         opposite: rgb [N, 6], the colour seen along view_dir, then along the opposite of
         the normal (the mesh's colour query; losses.with_diffuse_term ties the two).
-        video [N]: each sample's video (its appearance code; None: the reference's).
+        video [N]: each sample's video (its appearance code; None: the videos' mean).
         """
         out, grad = self._sdf_grad_t(x.t())
         sdf, geo = out.split([1, out.shape[0] - 1])

@@ -24,7 +24,7 @@ from tqdm import tqdm
 from pipeline.errors import InputError, ReconstructionError
 from pipeline.field.config import FieldConfig, config_dict, resolve_preset
 from pipeline.field.hull_init import fit_to_hull, strict_hull
-from pipeline.field.losses import losses, rgba_sums, with_curvature_term, with_diffuse_term
+from pipeline.field.losses import losses, rgba_sums, with_diffuse_term
 from pipeline.field.model import NeuSField
 from pipeline.field.poses import VideoPoses, linearised_sdf
 from pipeline.field.render import (
@@ -268,8 +268,6 @@ class _Trainer:
         terms = losses(cfg, rays, s.ray_ok, acc, grad)
         if rgb.shape[1] > 3:
             terms = with_diffuse_term(cfg, terms, w, rgb, s.ray_ok[s.ray])
-        if cfg.curvature_weight > 0:
-            terms = with_curvature_term(cfg, terms, model, s.x, grad, w * s.ray_ok[s.ray], self.gen)
         row = self.optimize(terms)
         if self.poses is not None:  # the largest correction so far (log / dvc plots)
             delta = self.poses.delta.detach()
