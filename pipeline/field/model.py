@@ -55,10 +55,10 @@ class NeuSField(torch.nn.Module):
         )
         self.sdf_out = torch.nn.Linear(h, 1 + g)
         dir_dim = cfg.sh_degree**2 if cfg.dir_encoding == "sh" else 3
-        a = cfg.appearance_dim
-        cdims = [g + 3 + dir_dim + a] + [cfg.color_hidden_dim] * cfg.color_hidden_layers
+        app = cfg.appearance_dim
+        cdims = [g + 3 + dir_dim + app] + [cfg.color_hidden_dim] * cfg.color_hidden_layers
         # one appearance code per video [V, A] (zeros: the videos start alike)
-        self.appearance = torch.nn.Parameter(torch.zeros(self.n_videos, a)) if a else None
+        self.appearance = torch.nn.Parameter(torch.zeros(self.n_videos, app)) if app else None
         self.color_layers = torch.nn.ModuleList(
             torch.nn.Linear(a, b) for a, b in zip(cdims[:-1], cdims[1:], strict=True)
         )

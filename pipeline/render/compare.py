@@ -40,9 +40,7 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:  # [F, 
 
 def winding_sign(mesh: TexturedMesh) -> float:
     """+1 when the faces wind counter-clockwise seen from outside (positive volume)."""
-    v = mesh.vertices[mesh.triangles]  # [F, 3, 3]
-    volume = np.einsum("fi,fi->f", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6
-    return 1.0 if volume >= 0 else -1.0
+    return 1.0 if signed_volume(mesh.vertices, mesh.triangles) >= 0 else -1.0
 
 
 def surface_samples(
