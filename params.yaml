@@ -95,7 +95,7 @@ mask:
 # may be added here; an absent key takes the preset's value.
 field:
   preset: quick       # quick (tests, previews; the per-video default) | default (CPU, ~15 min) | gpu
-  steps: 1500         # per-video fields only serve registration: ~40 s each on 2 CPU cores
+  steps: 1500         # per-video fields only serve registration: ~30-35 s each on 2 CPU cores, alone
   device: auto        # auto | cpu | cuda
   seed: 0
 
@@ -107,6 +107,7 @@ bounds:
   table_margin_m: 0.005 # board frame: search down to z = -this
   coarse_resolution: 64 # voxels along the search box's long side
   hull_resolution: 128  # voxels along the hull box's long side
+  clip_resolution: 128  # voxels along the unit cube's side: the hull a partial mesh is clipped to
   max_misses: 1         # views a hull voxel may fall outside its mask
   min_view_fraction: 0.8  # share of the views that must see a hull voxel
   dilate_px: 2          # masks dilated before carving (conservative)
@@ -120,6 +121,7 @@ partial_mesh:
   resolution: 192          # marching-cubes samples along the longest side of the region
   color: opposite_normal   # opposite_normal (paper) | fixed_dir (NeuS2-style baseline)
   fixed_dir: [0.0, 0.0, -1.0]  # world view direction for color: fixed_dir
+  clip_to_hull: true       # cut away surface outside the video's visual hull (masks contradict it)
   device: auto
 
 # Fan-in: one field on every registered video, in the reference video's board frame.

@@ -209,6 +209,7 @@ class FieldParams(Section):
     max_rays_per_step: int | None = Field(None, ge=16)
     fg_fraction: float | None = Field(None, ge=0, le=1)
     band_fraction: float | None = Field(None, ge=0, le=1)
+    background_rays: Literal["if_room", "always"] | None = None
     band_px: int | None = Field(None, ge=0)
     init_variance: float | None = None
     inv_s_end: float | None = Field(None, ge=0)
@@ -242,6 +243,10 @@ class BoundsParams(Section):
     table_margin_m: float = Field(0.005, ge=0, description="board frame: search down to z = -this")
     coarse_resolution: int = Field(64, ge=16, le=256, description="voxels, search box long side")
     hull_resolution: int = Field(128, ge=16, le=512, description="voxels, hull box long side")
+    clip_resolution: int = Field(
+        128, ge=0, le=512, description="voxels along the unit cube's side of the hull saved "
+        "with a field, which its partial mesh is clipped to (0: none saved)"
+    )
     max_misses: int = Field(1, ge=0, description="views a hull voxel may fall outside the mask")
     min_view_fraction: float = Field(
         0.8, gt=0, le=1, description="share of the views that must see a hull voxel (the "
@@ -266,6 +271,10 @@ class PartialMeshParams(Section):
     )
     fixed_dir: tuple[float, float, float] = Field(
         (0.0, 0.0, -1.0), description="world view direction for color: fixed_dir"
+    )
+    clip_to_hull: bool = Field(
+        True, description="cut away surface outside the video's visual hull (what its masks "
+        "contradict, e.g. a fin the field grew where few rays look), closed at the cut"
     )
     device: Literal["auto", "cpu", "cuda"] = "auto"
 

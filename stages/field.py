@@ -221,6 +221,8 @@ def write_outputs(outputs, result, bounds: ObjectBounds, *, cfg_dict, field: Fie
         "unit_from_world": np.asarray(result.unit_from_world),
         "occupancy": bounds.occupancy,
         "keep_plane_unit": bounds.keep_plane_unit,
+        "hull_unit": None if bounds.hull_unit is None else np.packbits(bounds.hull_unit),
+        "hull_unit_shape": None if bounds.hull_unit is None else list(bounds.hull_unit.shape),
     }
     metrics = {
         "video": video, "n_views": len(views), "steps": steps, **final,

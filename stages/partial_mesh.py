@@ -6,8 +6,12 @@
 
 Marching cubes at ``partial_mesh.resolution`` over the field's occupied region, the
 largest component, vertex colours with the view direction opposite to the normal
-(``partial_mesh.color``), back in the video's world (board frame, metres). Its own
-params section: the final mesh's ``mesh.*`` must not re-extract these.
+(``partial_mesh.color``), back in the video's world (board frame, metres). With
+``partial_mesh.clip_to_hull`` the surface is cut to the video's visual hull saved with
+the field (``bounds.clip_resolution``) and closed there: a fin the field grew outside
+every silhouette (seen on the demo: 34 mm off a face, registration failed) goes, since
+registration scores the partial meshes against the masks. Its own params section: the
+final mesh's ``mesh.*`` must not re-extract these.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from pipeline.errors import InputError
 from pipeline.field.extract import extract_mesh, mesh_stats
 from pipeline.field.model import NeuSField
 from pipeline.io.atomic import write_json
-from pipeline.io.field import read_field, write_ply
+from pipeline.io.field import hull_of, read_field, write_ply
 from pipeline.params import PartialMeshParams, load_params
 from stages._common import run_stage, split_paths, stage_parser
 
@@ -50,6 +54,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video:
     mesh = extract_mesh(model, unit_from_world, p.resolution,
                         occupancy=None if occupancy is None else np.asarray(occupancy, bool),
                         keep_plane=None if plane is None else np.asarray(plane, float),
+                        hull=hull_of(state) if p.clip_to_hull else None,
                         color=p.color, fixed_dir=np.asarray(p.fixed_dir, float))  # fmt: skip
     stats = mesh_stats(mesh)
     metrics = {"video": video, **stats, "units": info.get("units", "m"), "color": p.color,

@@ -213,6 +213,9 @@ def test_sphere_bounds_and_march():
     s = march(o, d, grid, 64, torch.zeros(2))
     assert (s.ray == 0).all() and s.t.min() >= 3.0 - 1e-6 and s.t.max() <= 4.0
     assert s.ray.numel() == 32  # half the chord of length 2 at spacing 2 / 64
+    cut = march(o, d, grid, 64, torch.zeros(2), max_samples=20)  # the bucket's prefix cut
+    assert cut.ray.numel() == 0 and not cut.ray_ok.any()
+    assert cut.wanted.tolist() == [32, 0]  # what the rays wanted, cut or not
 
 
 def test_rays_with_distortion_reproject():
@@ -331,6 +334,25 @@ def extract_radius_m(model: NeuSField, n: int = 96) -> np.ndarray:
     uf = unit_from_world()
     world = (v - uf[:3, 3]) / uf[0, 0]
     return np.linalg.norm(world - CENTER, axis=1)
+
+
+def test_background_rays_are_trained_every_step(views, trained):
+    # "always" (the quick preset): the batch is sized by every ray's samples, so the
+    # bucket's prefix cut, which drops the rays at the end of the batch (the background
+    # ones), stays rare. "if_room" (the old sizing) settles where the bucket overflows and
+    # the band gets almost nothing once the occupied shell is thick.
+    cfg = resolve_preset(FieldParams(preset="quick"))
+    assert cfg.background_rays == "always"
+    late = trained.log[len(trained.log) // 3:]
+    assert np.mean([r["rays_cut"] for r in late]) < 0.1
+    band = np.mean([r["band_share"] for r in late])
+    assert band > 0.05
+    assert np.mean([r["n_samples"] for r in late]) > 0.6 * cfg.samples_per_step  # still full
+    old = train_field(views, unit_from_world(), FieldParams(preset="quick", steps=300,
+                      background_rays="if_room"), progress=False)  # fmt: skip
+    late_old = old.log[len(old.log) // 3:]
+    assert np.mean([r["rays_cut"] for r in late_old]) > 0.2
+    assert np.mean([r["band_share"] for r in late_old]) < 0.5 * band
 
 
 def test_field_learns_sphere(trained):

@@ -149,6 +149,33 @@ def test_largest_component_and_occupancy_region():
     assert small.voxel_m < mesh.voxel_m / 3
 
 
+def test_hull_clip_cuts_a_fin_outside_the_hull_and_closes_the_mesh():
+    # a box with a thin fin (as a quick field grew on the demo) and the box's visual
+    # hull: the clip removes the fin, keeps the box within a hull cell, stays closed
+    box = BoxField([0.3, 0.2, 0.25])
+
+    class BoxWithFin(BoxField):
+        def sdf(self, x):
+            fin = BoxField([0.2, 0.02, 0.1], center=[0.45, 0.0, 0.0]).sdf(x)
+            return torch.minimum(box.sdf(x), fin)
+
+    field = BoxWithFin([0.3, 0.2, 0.25])
+    c = 64
+    centres = -1 + (np.arange(c) + 0.5) * 2 / c
+    x, y, z = np.meshgrid(centres, centres, centres, indexing="ij")
+    pts = torch.from_numpy(np.stack([x, y, z], -1).reshape(-1, 3)).float()
+    hull = (box.sdf(pts) <= 0.5 * 2 / c).numpy().reshape(c, c, c)  # cells the box enters
+    plain = extract_mesh(field, UNIT_FROM_WORLD, 96)
+    clipped = extract_mesh(field, UNIT_FROM_WORLD, 96, hull=hull)
+    to_unit = lambda v: transform_points(UNIT_FROM_WORLD, v)  # noqa: E731
+    assert to_unit(plain.vertices_m)[:, 0].max() > 0.6  # the fin, 0.35 beyond the face
+    p = to_unit(clipped.vertices_m)
+    margin = 2 / c + plain.voxel_m * 8  # one hull cell + one sample of the grid
+    np.testing.assert_array_less(np.abs(p).max(0), [0.3, 0.2, 0.25] + np.array(margin))
+    np.testing.assert_array_less([0.3, 0.2, 0.25] - np.array(plain.voxel_m * 8), np.abs(p).max(0))
+    assert mesh_stats(clipped)["closed"] and clipped.n_components == 1
+
+
 def test_extraction_grid_covers_occupied_box():
     occ = np.zeros((16, 16, 16), bool)
     occ[4:9, 2:14, 7] = True

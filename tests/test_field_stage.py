@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from scipy import ndimage
 
 from pipeline.errors import InputError
 from pipeline.field.bounds import look_at_point, object_bounds
@@ -25,7 +26,7 @@ from pipeline.hull import VoxelGrid, render_silhouette
 from pipeline.io.atomic import read_json
 from pipeline.io.capture import read_ground_truth
 from pipeline.io.dtu import read_idr_scan, unit_sphere
-from pipeline.io.field import read_field, read_ply
+from pipeline.io.field import hull_of, read_field, read_ply
 from pipeline.params import BoundsParams, FieldParams, PartialMeshParams, load_params
 from stages import field as field_stage
 from stages import partial_mesh as mesh_stage
@@ -69,6 +70,19 @@ def test_bounds_contain_object_and_are_tight(demo, video, board_frame):
     ijk = np.clip(np.floor((unit + 1) * r / 2).astype(int), 0, r - 1)
     assert b.occupancy[ijk[:, 0], ijk[:, 1], ijk[:, 2]].all()
     assert b.occupancy.mean() < 0.3
+    # the hull the partial mesh is clipped to: holds the object (to a cell: voxel-centre
+    # tests), ends within a few mm of it (the views surround the object), but below:
+    # under the table nothing contradicts it (the table plane cuts there)
+    h, c = b.hull_unit, b.hull_unit.shape[0]
+    assert c == BOUNDS.clip_resolution
+    ijk = np.clip(np.floor((unit + 1) * c / 2).astype(int), 0, c - 1)
+    assert ndimage.binary_dilation(h)[ijk[:, 0], ijk[:, 1], ijk[:, 2]].all()
+    assert h[ijk[:, 0], ijk[:, 1], ijk[:, 2]].mean() > 0.9
+    idx = np.argwhere(h)
+    h_lo = b.center + (-1 + idx.min(0) * 2 / c) * b.radius
+    h_hi = b.center + (-1 + (idx.max(0) + 1) * 2 / c) * b.radius
+    slack = 0.15 * half_diag
+    assert np.all(h_lo[:2] > lo[:2] - slack) and np.all(h_hi < hi + slack), (h_lo - lo, h_hi - hi)
     if board_frame:  # the field ends at the table: no cell wholly below z = 0
         z_top = (b.center[2] + (-1 + (np.arange(r) + 1) * 2 / r) * b.radius)  # cells' tops
         assert not b.occupancy[:, :, z_top < -1e-9].any()
@@ -172,6 +186,17 @@ def test_partial_mesh_stage(demo, workspace, trained):
     m = read_json(out["metrics"])
     assert m["vertices"] == len(verts) and m["faces"] == len(faces)
     assert m["closed"] is True and len(m["extents_mm"]) == 3  # marching cubes of a clipped field
+    # clipped to the video's visual hull saved with the field: no vertex beyond it
+    state, info = read_field(trained["field"])
+    hull = hull_of(state)
+    assert hull is not None and hull.shape == (BOUNDS.clip_resolution,) * 3
+    c = hull.shape[0]
+    unit = transform_points(np.asarray(info["unit_from_world"]), verts)
+    ijk = np.clip(np.floor((unit + 1) * c / 2).astype(int), 0, c - 1)
+    # the clip's cell of margin, plus a marching-cubes sample (interpolated between them)
+    step_cells = m["voxel_mm"] / 1000 * np.asarray(info["unit_from_world"])[0, 0] * c / 2
+    grown = ndimage.binary_dilation(hull, iterations=2 + int(np.ceil(step_cells)))
+    assert grown[ijk[:, 0], ijk[:, 1], ijk[:, 2]].all()
 
 
 def test_field_stage_without_usable_masks_fails_cleanly(demo, tmp_path, capsys):

@@ -60,6 +60,10 @@ class ObjectBounds:
     # [K, 4] rows (a, b, c, d) in unit coordinates: the object is where a x + b y + c z + d
     # >= 0 for every row (the tables it stood on)
     keep_plane_unit: np.ndarray | None = None
+    # bool [C, C, C] over the unit cube (as ``occupancy``, finer, not dilated): the visual
+    # hull with what the masks do not contradict (parts out of frame stay), which the
+    # partial mesh is clipped to; None when ``clip_resolution`` is 0
+    hull_unit: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -182,6 +186,10 @@ def object_bounds(
     # frame in many views (seen by fewer than min_view_fraction) stay possible.
     unit_occ = _hull(cells, masks, intr, cfw, params, frustums=False)
     unit_occ = ndimage.binary_dilation(unit_occ, np.ones((3, 3, 3), bool))
+    hull_unit = None
+    if params.clip_resolution:
+        clip = VoxelGrid.from_bounds(center - radius, center + radius, params.clip_resolution)
+        hull_unit = _hull(clip, masks, intr, cfw, params, frustums=False)
     plane = None
     if board_frame and params.clip_table:
         world = OWN_TABLE[None]
@@ -190,7 +198,7 @@ def object_bounds(
         plane = planes_to_unit(world, center, radius)
         unit_occ &= cells_above(plane, occupancy_resolution)
     return ObjectBounds(unit_from_world, center, radius, h_lo, h_hi, unit_occ, lo, hi, len(masks),
-                        plane)  # fmt: skip
+                        plane, hull_unit)  # fmt: skip
 
 
 def table_of(ref_from_video: np.ndarray) -> np.ndarray:

@@ -68,6 +68,19 @@ class FieldConfig:
     # silhouette's outside; the rest: anywhere)
     band_fraction: float = 0.75
     band_px: int = 16
+    # How the ray batch is sized to the bucket. "if_room": by the samples kept, so the
+    # mask rays (drawn first, the most samples each) fill it and the background rays
+    # behind them are cut once the surface gets thin enough to leave no room (on the
+    # demo, from step ~450). "always": by every ray's samples, so all fit and the
+    # background rays are trained every step (fewer rays). The quick per-video fields
+    # need "always": without background rays one grew a fin 34 mm outside the masks and
+    # bloated 1-3 mm, and registration failed (IoU 0.889). With it and a 0.75 share of
+    # mask rays (fewer mask rays made the colours too poor to tell the print's turns:
+    # colour agreement 0.57 -> -0.04) the same inputs register at IoU 0.971, colour 0.52,
+    # 0.31 deg. The default preset's joint field measured better with "if_room" (demo
+    # Chamfer 0.19-0.22 vs 0.28 mm, extents +2.0/2.6 vs +2.9/4.1 %): its sharpness s
+    # grew freely, with background rays it stayed at the floor.
+    background_rays: Literal["if_room", "always"] = "if_room"
     init_variance: float = 0.3  # NeuS: inv-sharpness s = exp(10 * variance)
     # floor under the learned s, log-linear from 1 at step 0 to this at the last step
     # (0: off). A short CPU run never gets sharp on its own; a sharp density puts the
@@ -105,6 +118,7 @@ PRESETS: dict[str, FieldConfig] = {
         occupancy_update_every=50, occupancy_warmup_steps=100, hull_init_steps=60,
         inv_s_end=500.0, pose_refine_lr=0.0,  # a quick field's surface is too soft to pose by
         diffuse_weight=0.0, appearance_dim=0,  # the per-video fields: registration only
+        background_rays="always", fg_fraction=0.75, band_fraction=0.8,  # see background_rays
         log_every=20,
     ),  # fmt: skip
     # CPU: DTU at 800x600 in <= 20 min on 2 cores

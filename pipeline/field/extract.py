@@ -22,6 +22,7 @@ from typing import Literal
 import numpy as np
 import open3d as o3d
 import torch
+from scipy import ndimage
 from skimage.measure import marching_cubes
 
 from pipeline.errors import ReconstructionError
@@ -31,6 +32,10 @@ ColorMethod = Literal["opposite_normal", "fixed_dir"]
 DEFAULT_FIXED_DIR = (0.0, 0.0, -1.0)  # world: looking straight down (board frame, z up)
 BATCH = 1 << 16
 PAD_SDF = 1.0  # value outside the sampled box (unit coordinates): "outside"
+# a hull clip cuts this many hull cells outside the hull: the true surface lies inside
+# the hull's cells (masks dilated before carving), a voxel-centre test can miss a cell
+# the surface just enters
+HULL_CLIP_MARGIN_CELLS = 1.0
 
 
 @dataclass
@@ -131,6 +136,22 @@ def sample_sdf(
     return out.reshape(grid.shape)
 
 
+def hull_distance(hull: np.ndarray, grid: SampleGrid) -> np.ndarray:
+    """Signed distance [nx, ny, nz] (unit coordinates, > 0 outside) from the grid's points
+    to a bool [C, C, C] hull over the unit cube (cell centres ``-1 + (i + 0.5) 2 / C``),
+    less ``HULL_CLIP_MARGIN_CELLS``; outside the cube's cells counts as outside."""
+    cell = 2.0 / np.array(hull.shape)
+    pad = np.pad(hull, 1)  # the cube's outside is outside the hull
+    dist = ndimage.distance_transform_edt(~pad, sampling=cell) - ndimage.distance_transform_edt(
+        pad, sampling=cell
+    )
+    axes = [((grid.lo[a] + np.arange(n) * grid.step + 1.0) / cell[a] + 0.5).astype(np.float32)
+            for a, n in enumerate(grid.shape)]  # fmt: skip  # index in the padded grid
+    ii, jj, kk = np.meshgrid(*axes, indexing="ij")
+    out = ndimage.map_coordinates(dist.astype(np.float32), [ii, jj, kk], order=1, mode="nearest")
+    return out - HULL_CLIP_MARGIN_CELLS * float(cell.max())
+
+
 def surface(volume: np.ndarray, grid: SampleGrid) -> tuple[np.ndarray, np.ndarray]:
     """Marching cubes of the zero level: (vertices [V, 3] unit, faces [F, 3] outward)."""
     if not (volume.min() < 0 < volume.max()):
@@ -204,16 +225,22 @@ def extract_mesh(
     fixed_dir: np.ndarray | None = None,
     keep_largest: bool = True,
     keep_plane: np.ndarray | None = None,
+    hull: np.ndarray | None = None,
 ) -> MeshResult:
     """The field's surface in world coordinates with vertex colours (see module doc).
 
     ``occupancy``: bool [R, R, R] over the unit cube [-1, 1]^3 bounding the region to
     mesh; ``fixed_dir``: world view direction for ``color="fixed_dir"`` (default
     straight down); ``keep_plane``: unit-coordinate half-spaces [K, 4] the mesh is cut to
-    and closed at (ObjectBounds.keep_plane_unit: the tables).
+    and closed at (ObjectBounds.keep_plane_unit: the tables); ``hull``: bool [C, C, C]
+    over the unit cube (ObjectBounds.hull_unit), the surface is cut to it (one cell of
+    margin) and closed there: what the masks contradict is not the object.
     """
     grid = extraction_grid(resolution, occupancy)
-    verts, faces = surface(sample_sdf(model, grid, keep_plane=keep_plane), grid)
+    volume = sample_sdf(model, grid, keep_plane=keep_plane)
+    if hull is not None and np.any(hull):  # (an empty hull: nothing to cut to, none kept)
+        volume = np.maximum(volume, hull_distance(np.asarray(hull, bool), grid))
+    verts, faces = surface(volume, grid)
     n_comp = 1
     if keep_largest:
         verts, faces, n_comp = largest_component(verts, faces)

@@ -129,6 +129,7 @@ class Samples:
     dirs: torch.Tensor  # [n, 3]
     ray_ok: torch.Tensor  # [R] bool: rays whose samples all fit the bucket
     n_rays: int
+    wanted: torch.Tensor | None = None  # [R] each ray's occupied samples, before the cut
 
 
 def march(
@@ -164,15 +165,16 @@ def march(
         hull = lost[:, None] & ((code & BASE) > 0)
         occ |= hull & (torch.cumsum(hull, 1) <= explore_samples)
     ray_ok = torch.ones(len(o), dtype=torch.bool, device=o.device)
+    per_ray = occ.sum(1)  # [R]
     if max_samples is not None:
-        ray_ok = torch.cumsum(occ.sum(1), 0) <= max_samples  # keep a prefix of the rays
+        ray_ok = torch.cumsum(per_ray, 0) <= max_samples  # keep a prefix of the rays
         occ &= ray_ok[:, None]
     flat = torch.nonzero(occ.view(-1)).squeeze(1)  # ray-major, increasing t
     ray = flat // max(n_steps, 1)
     tk = t.view(-1).index_select(0, flat)
     dk = d.index_select(0, ray)
     x = torch.addcmul(o.index_select(0, ray), tk[:, None], dk)
-    return Samples(ray, tk, x, dk, ray_ok, len(o))
+    return Samples(ray, tk, x, dk, ray_ok, len(o), per_ray)
 
 
 def neus_alpha(

@@ -41,6 +41,7 @@ __all__ = ["TrainResult", "TrainView", "pick_device", "train_field"]
 
 STATE_VERSION = 1
 HULL_FIT_RESOLUTION = 128  # grid of the warm start's target (strictly carved hull)
+BUCKET_FILL = 0.9  # background_rays "always": the batch fills this much of the bucket
 
 
 @dataclass
@@ -212,12 +213,18 @@ class _Trainer:
 
     def _rays(self) -> dict[str, torch.Tensor]:
         cfg = self.cfg
-        n = int(cfg.samples_per_step / max(self.samples_per_ray, 1.0))
+        fill = BUCKET_FILL if cfg.background_rays == "always" else 1.0
+        n = int(fill * cfg.samples_per_step / max(self.samples_per_ray, 1.0))
         n = max(64, min(cfg.max_rays_per_step, n))
         n_fg = int(round(n * cfg.fg_fraction))
         n_band = int(round((n - n_fg) * cfg.band_fraction))
+        if self.views.band.numel() == 0:  # no masks: no band
+            n_band = 0
         pix = self.views.sample(n_fg, n - n_fg - n_band, self.gen, n_band)
         rays = self.views.rays(pix)
+        rays["kind"] = torch.repeat_interleave(  # [R] 0: mask pixel, 1: band, 2: any
+            torch.arange(3, device=self.dev),
+            torch.tensor([n_fg, n_band, n - n_fg - n_band], device=self.dev))  # fmt: skip
         if self.poses is not None:  # every video's cameras where its correction puts them
             rays["origins"], rays["dirs"] = self.poses.move_rays(rays["origins"], rays["dirs"],
                                                                  rays["video"])  # fmt: skip
@@ -243,7 +250,10 @@ class _Trainer:
         s = march(rays["origins"], rays["dirs"], self.grid, cfg.march_steps, jitter,
                   cfg.samples_per_step, rays["mask"] > 0.5, cfg.explore_samples)  # fmt: skip
         n = s.ray.numel()
-        self.samples_per_ray = 0.9 * self.samples_per_ray + 0.1 * max(n / n_rays, 0.5)
+        # "always": every ray's samples, cut or not; "if_room": the kept ones, which settles
+        # where the bucket overflows (see FieldConfig.background_rays)
+        want = int(s.wanted.sum()) if cfg.background_rays == "always" else n
+        self.samples_per_ray = 0.9 * self.samples_per_ray + 0.1 * max(want / n_rays, 0.5)
         video = rays["video"][s.ray] if cfg.appearance_dim else None  # [n]
         if cfg.compile:  # padded bucket
             x, dirs = pad_to(cfg.samples_per_step, s.x, s.dirs)
@@ -273,7 +283,12 @@ class _Trainer:
             delta = self.poses.delta.detach()
             row["pose_rot_deg"] = math.degrees(float(delta[:, :3].norm(dim=1).max()))
             row["pose_shift"] = float(delta[:, 3:].norm(dim=1).max())  # unit lengths
-        return {**row, "s": float(inv_s.detach()), "n_rays": n_rays, "n_samples": n}
+        # what the bucket's prefix cut left of each ray kind: the background rays come last
+        # (measured on the demo's quick fields: none of them kept from step ~450 on)
+        shares = torch.bincount(rays["kind"][s.ray], minlength=3).float() / max(n, 1)
+        return {**row, "s": float(inv_s.detach()), "n_rays": n_rays, "n_samples": n,
+                "rays_cut": 1.0 - float(s.ray_ok.float().mean()) if n_rays else 0.0,
+                "band_share": float(shares[1]), "free_share": float(shares[2])}  # fmt: skip
 
     def optimize(self, terms: dict[str, torch.Tensor], what: str = "field",
                  kept: str = " (the last checkpoint is kept)") -> dict:  # fmt: skip

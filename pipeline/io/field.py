@@ -130,3 +130,13 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | Non
         raise InputError(f"mesh {path} has no triangles (unreadable or empty)")
     colors = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None
     return np.asarray(mesh.vertices), np.asarray(mesh.triangles, np.int64), colors
+
+
+def hull_of(state: dict) -> np.ndarray | None:
+    """The saved visual hull bool [C, C, C] over the unit cube (bit-packed in the state; a
+    field from before it was saved has none)."""
+    packed, shape = state.get("hull_unit"), state.get("hull_unit_shape")
+    if packed is None or shape is None:
+        return None
+    n = int(np.prod(shape))
+    return np.unpackbits(np.asarray(packed, np.uint8), count=n).astype(bool).reshape(shape)
