@@ -125,9 +125,10 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     # leave a dome above the can's top (7 mm at the default preset), the flipped video
     # stood it on its rim.
     others = [table_of(t) for v, t in reg.ref_from_video.items() if v != reg.reference]
-    bounds = object_bounds(
+    bounds = object_bounds(  # no clip hull: only the per-video partial meshes are cut
         [v.mask for v in views], [v.intrinsics for v in views],
-        np.stack([v.cam_from_world for v in views]), bounds_params, board_frame=True,
+        np.stack([v.cam_from_world for v in views]),
+        bounds_params.model_copy(update={"clip_resolution": 0}), board_frame=True,
         occupancy_resolution=cfg.occupancy_resolution,
         unit_from_world=None if warm is None else np.asarray(warm[1]["unit_from_world"], float),
         other_tables=np.array(others) if others else None,
