@@ -218,13 +218,9 @@ class _Trainer:
         n = max(64, min(cfg.max_rays_per_step, n))
         n_fg = int(round(n * cfg.fg_fraction))
         n_band = int(round((n - n_fg) * cfg.band_fraction))
-        if self.views.band.numel() == 0:  # no masks: no band
-            n_band = 0
-        pix = self.views.sample(n_fg, n - n_fg - n_band, self.gen, n_band)
+        pix, kind = self.views.sample(n_fg, n - n_fg - n_band, self.gen, n_band)
         rays = self.views.rays(pix)
-        rays["kind"] = torch.repeat_interleave(  # [R] 0: mask pixel, 1: band, 2: any
-            torch.arange(3, device=self.dev),
-            torch.tensor([n_fg, n_band, n - n_fg - n_band], device=self.dev))  # fmt: skip
+        rays["kind"] = kind  # [R] 0: mask pixel, 1: band, 2: any
         if self.poses is not None:  # every video's cameras where its correction puts them
             rays["origins"], rays["dirs"] = self.poses.move_rays(rays["origins"], rays["dirs"],
                                                                  rays["video"])  # fmt: skip

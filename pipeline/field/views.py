@@ -136,9 +136,11 @@ class ViewSet:
     def __len__(self) -> int:
         return len(self.width)
 
-    def sample(self, n_fg: int, n_any: int, gen: torch.Generator, n_band: int = 0) -> torch.Tensor:
-        """Global pixel ids [n_fg + n_band + n_any]: from mask pixels, from the background
-        band around the masks (none indexed: from anywhere), then from anywhere."""
+    def sample(self, n_fg: int, n_any: int, gen: torch.Generator,
+               n_band: int = 0) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+        """(global pixel ids [n_fg + n_band + n_any], their kind [same]: 0 mask pixel, 1 the
+        background band around the masks, 2 any pixel). With no band indexed (no masks)
+        the band's rays come from anywhere too."""
         dev = self.device
         a = self.fg[torch.randint(0, self.fg.numel(), (n_fg,), generator=gen, device=dev)]
         if self.band.numel() == 0:
@@ -146,7 +148,9 @@ class ViewSet:
         c = self.band[torch.randint(0, max(self.band.numel(), 1), (n_band,), generator=gen,
                                     device=dev)]  # fmt: skip
         b = torch.randint(0, self.n_pixels, (n_any,), generator=gen, device=dev)
-        return torch.cat([a, c, b])
+        kind = torch.repeat_interleave(torch.arange(3, device=dev),
+                                       torch.tensor([n_fg, n_band, n_any], device=dev))  # fmt: skip
+        return torch.cat([a, c, b]), kind
 
     def rays(self, pix: torch.Tensor) -> dict[str, torch.Tensor]:
         """Rays and targets of global pixel ids pix [R]."""
