@@ -213,6 +213,7 @@ class FieldParams(Section):
     band_px: int | None = Field(None, ge=0)
     init_variance: float | None = None
     inv_s_end: float | None = Field(None, ge=0)
+    inv_s_ramp: float | None = Field(None, gt=0, le=1)
     cos_anneal_steps: int | None = Field(None, ge=0)
     occupancy_resolution: int | None = Field(None, ge=8, le=512)
     occupancy_update_every: int | None = Field(None, ge=1)

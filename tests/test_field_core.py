@@ -314,6 +314,20 @@ def test_presets_and_overrides():
     assert cfg.steps == 7 and cfg.n_levels == PRESETS["quick"].n_levels
 
 
+def test_sharpness_floor_reaches_its_end_at_the_ramp(views):
+    # the floor under s rises log-linearly to inv_s_end over inv_s_ramp of the steps and is
+    # held there, so the last steps train at the full sharpness (a soft s biases the
+    # silhouettes outward: the joint field bloated by a median 0.15 mm with the ramp at 1)
+    for ramp in (0.5, 1.0):
+        run = train_field(views, unit_from_world(), small_params(steps=30, inv_s_ramp=ramp,
+                          inv_s_end=300.0), progress=False)  # fmt: skip
+        for row in run.log:
+            floor = 300.0 ** min((row["step"] - 1) / (ramp * 29), 1.0)
+            assert row["s"] >= floor * (1 - 1e-4), (ramp, row["step"])
+        mid = [r["s"] for r in run.log if r["step"] == 20][0]
+        assert (mid >= 300.0 * (1 - 1e-4)) == (ramp == 0.5), (ramp, mid)
+
+
 # ---------------------------------------------------------------- learns a sphere
 def extract_radius_m(model: NeuSField, n: int = 96) -> np.ndarray:
     """Distances (metres) from the true centre of the largest marching-cubes component."""

@@ -86,6 +86,13 @@ class FieldConfig:
     # (0: off). A short CPU run never gets sharp on its own; a sharp density puts the
     # colour where the mesh will be (the mesh is coloured at its vertices).
     inv_s_end: float = 1000.0
+    # share of the steps the floor takes to reach inv_s_end; the rest train at it. The
+    # learned s stays on the floor, and a soft s bloats the surface: a ray just inside a
+    # silhouette only gets opacity ~ sigmoid(s * depth), so the mask loss pushes the
+    # surface out by a few 1/s. Ramped over all steps (1.0), the demo's joint field came
+    # out a median 0.15 mm outside the box (Chamfer 0.227 mm); over 0.7 of them, -0.02 mm
+    # and 0.168 mm (0.5: 0.163 mm, but one 1.5 mm bump; inv_s_end 2000: 0.187 mm)
+    inv_s_ramp: float = 1.0
     cos_anneal_steps: int = 500
     occupancy_resolution: int = 64
     occupancy_update_every: int = 100
@@ -122,7 +129,7 @@ PRESETS: dict[str, FieldConfig] = {
         log_every=20,
     ),  # fmt: skip
     # CPU: DTU at 800x600 in <= 20 min on 2 cores
-    "default": FieldConfig(),
+    "default": FieldConfig(inv_s_ramp=0.7),
     # NeuS2-like on a GPU
     "gpu": FieldConfig(
         steps=20000, lr_warmup_steps=500, n_levels=16, log2_table_size=19,

@@ -200,7 +200,8 @@ class _Trainer:
         cfg, step = self.cfg, self.step
         self.model.set_active_levels(active_levels(step, cfg))
         if cfg.inv_s_end > 0:
-            self.model.s_floor.fill_(cfg.inv_s_end ** min(step / max(cfg.steps - 1, 1), 1.0))
+            ramp_steps = max(cfg.inv_s_ramp * (cfg.steps - 1), 1.0)
+            self.model.s_floor.fill_(cfg.inv_s_end ** min(step / ramp_steps, 1.0))
         f = lr_factor(step, cfg)
         for g in self.opt.param_groups:
             g["lr"] = cfg.lr * f
