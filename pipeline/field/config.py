@@ -82,7 +82,7 @@ class FieldConfig:
     # grew freely, with background rays it stayed at the floor.
     background_rays: Literal["if_room", "always"] = "if_room"
     init_variance: float = 0.3  # NeuS: inv-sharpness s = exp(10 * variance)
-    # floor under the learned s, log-linear from 1 at step 0 to this at the last step
+    # floor under the learned s, log-linear from 1 at step 0 to this (by inv_s_ramp)
     # (0: off). A short CPU run never gets sharp on its own; a sharp density puts the
     # colour where the mesh will be (the mesh is coloured at its vertices).
     inv_s_end: float = 1000.0
