@@ -37,7 +37,7 @@ from pipeline.field.config import config_dict, resolve_preset
 from pipeline.field.train import train_field
 from pipeline.field.views import TrainView
 from pipeline.io.atomic import atomic_file, write_json
-from pipeline.io.field import load_checkpoint, save_checkpoint, write_field
+from pipeline.io.field import hull_state, load_checkpoint, save_checkpoint, write_field
 from pipeline.io.views import load_views
 from pipeline.params import BoundsParams, FieldParams, load_params
 from stages._common import run_stage, split_paths, stage_parser
@@ -221,8 +221,7 @@ def write_outputs(outputs, result, bounds: ObjectBounds, *, cfg_dict, field: Fie
         "unit_from_world": np.asarray(result.unit_from_world),
         "occupancy": bounds.occupancy,
         "keep_plane_unit": bounds.keep_plane_unit,
-        "hull_unit": None if bounds.hull_unit is None else np.packbits(bounds.hull_unit),
-        "hull_unit_shape": None if bounds.hull_unit is None else list(bounds.hull_unit.shape),
+        **hull_state(bounds.hull_unit),
     }
     metrics = {
         "video": video, "n_views": len(views), "steps": steps, **final,

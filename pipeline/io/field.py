@@ -132,6 +132,14 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | Non
     return np.asarray(mesh.vertices), np.asarray(mesh.triangles, np.int64), colors
 
 
+def hull_state(hull: np.ndarray | None) -> dict:
+    """The state entries of a visual hull bool [C, C, C] (bit-packed; ``hull_of`` reads
+    them back)."""
+    if hull is None:
+        return {"hull_unit": None, "hull_unit_shape": None}
+    return {"hull_unit": np.packbits(hull), "hull_unit_shape": list(hull.shape)}
+
+
 def hull_of(state: dict) -> np.ndarray | None:
     """The saved visual hull bool [C, C, C] over the unit cube (bit-packed in the state; a
     field from before it was saved has none)."""
