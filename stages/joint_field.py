@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.field.bounds import object_bounds, table_of
+from pipeline.field.bounds import object_bounds, table_of, with_other_tables
 from pipeline.field.config import config_dict, resolve_preset
 from pipeline.field.train import train_field
 from pipeline.geometry import rotation_angle_deg
@@ -151,6 +151,14 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     refined = refined_registration(read_stage_json(Path(inputs["register"]), "register"),
                                    result.video_corrections, bounds.center)  # fmt: skip
     moved = {v: r["refinement"] for v, r in refined["videos"].items() if v != reg.reference}
+    # The mesh ends at the other videos' tables where the refinement put them. Training
+    # cut the occupancy at the registration's tables, but in whole cells (3 mm on the
+    # demo) kept on their side, so the field is trained past a table moved by a ~0.5 mm
+    # correction. At the registration's tables (0.75 deg off, 0.13 after refinement) the
+    # demo box came out 110.49 mm tall, at the refined ones 110.30 (truth 110).
+    refined_tables = [table_of(np.asarray(r["ref_from_video"], float))
+                      for v, r in refined["videos"].items() if v != reg.reference]  # fmt: skip
+    bounds = with_other_tables(bounds, np.array(refined_tables) if refined_tables else None)
     for v, r in moved.items():
         log.info("joint_field: %s registration refined by %.3f deg, object centre moved "
                  "%.3f mm", v, r["rotation_deg"], r["center_shift_mm"])  # fmt: skip

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline.field.bounds import table_of, table_planes_unit
 from pipeline.geometry import transform_points
 from pipeline.io.atomic import read_json, write_json
 from pipeline.io.capture import read_ground_truth
@@ -92,6 +93,29 @@ def test_default_preset_keeps_an_exact_registration(fan, tmp_path):
     given = read_json(inputs["register"])["videos"]["flipped"]["ref_from_video"]
     np.testing.assert_allclose(read_json(out["register"])["videos"]["flipped"]["ref_from_video"],
                                c @ np.asarray(given), atol=1e-12)  # fmt: skip
+
+
+def test_mesh_is_cut_at_the_refined_tables(fan, tmp_path):
+    """With pose refinement on, the field's cut planes (the mesh ends there) are the other
+    video's table where the refined registration puts it, not the given one."""
+    _, _, inputs, _, _ = fan
+    out = {"field": tmp_path / "joint", "log": tmp_path / "joint.csv",
+           "metrics": tmp_path / "joint.json", "register": tmp_path / "refined.json"}
+    params = JointFieldParams(preset="quick", device="cpu", steps=60, pose_refine_lr=2e-3,
+                              pose_refine_from_step=10)  # fmt: skip
+    joint_stage.main({"joint_field": params, "bounds": BoundsParams()},
+                     {**inputs, "work": tmp_path / "work"}, out)  # fmt: skip
+    state, info = read_field(out["field"])
+    refined = read_json(out["register"])["videos"]["flipped"]
+    assert refined["refinement"]["rotation_deg"] > 0.01, refined["refinement"]
+    unit_from_world = np.asarray(info["unit_from_world"])
+    radius = 1.0 / unit_from_world[0, 0]
+    centre = -unit_from_world[:3, 3] * radius
+    given = read_json(inputs["register"])["videos"]["flipped"]["ref_from_video"]
+    planes = {k: table_planes_unit(table_of(np.asarray(t)), centre, radius)
+              for k, t in (("refined", refined["ref_from_video"]), ("given", given))}
+    np.testing.assert_allclose(np.asarray(state["keep_plane_unit"]), planes["refined"], atol=1e-9)
+    assert np.abs(planes["refined"] - planes["given"]).max() > 1e-4
 
 
 def test_joint_mesh_is_the_whole_object_in_metres(fan):

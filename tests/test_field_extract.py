@@ -7,13 +7,24 @@ colours; a similarity ``unit_from_world`` with rotation checks the way back to m
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 
 from pipeline.errors import ReconstructionError
 from pipeline.field.analytic import BoxField, SphereField, position_color, view_color
-from pipeline.field.bounds import OWN_TABLE, cells_above, object_bounds, planes_to_unit, table_of
+from pipeline.field.bounds import (
+    OWN_TABLE,
+    ObjectBounds,
+    cells_above,
+    object_bounds,
+    planes_to_unit,
+    table_of,
+    table_planes_unit,
+    with_other_tables,
+)
 from pipeline.field.extract import extract_mesh, extraction_grid, mesh_stats, occupied_box
 from pipeline.field.train import train_field
 from pipeline.geometry import (
@@ -121,6 +132,25 @@ def test_other_videos_table_cuts_the_top():
     keep = cells_above(planes, 10)  # cells span z = 0.01 + (-1 + 0.2 i) 0.05 ... + 0.01
     z_lo = centre_world[2] + (-1 + np.arange(10) * 0.2) * unit_radius_m
     np.testing.assert_array_equal(keep[0, 0], (z_lo + 0.2 * unit_radius_m > 0) & (z_lo < 0.02))
+
+
+def test_other_tables_move_with_their_video():
+    """Re-cutting at a moved table (the joint field's refined registration) replaces the
+    other videos' planes and keeps the board frame's own; bounds cut at no table stay so."""
+    centre_world, unit_radius_m = np.array([0.02, -0.01, 0.01]), 0.05
+    flip = make_transform(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 0.02]))
+    planes = table_planes_unit(table_of(flip), centre_world, unit_radius_m)
+    bounds = ObjectBounds(np.eye(4), centre_world, unit_radius_m, np.zeros(3), np.ones(3),
+                          np.ones((4, 4, 4), bool), np.zeros(3), np.ones(3), 3, planes)  # fmt: skip
+    lower = make_transform(np.eye(3), np.array([0.0, 0.0, -0.001])) @ flip  # 1 mm down
+    moved = with_other_tables(bounds, table_of(lower)[None])
+    np.testing.assert_allclose(moved.keep_plane_unit[0], bounds.keep_plane_unit[0])
+    # unit z of the world's z = 0.019: (0.019 - 0.01) / 0.05, the normal still down
+    np.testing.assert_allclose(moved.keep_plane_unit[1], [0, 0, -1, 0.18], atol=1e-12)
+    np.testing.assert_allclose(bounds.keep_plane_unit[1], [0, 0, -1, 0.2], atol=1e-12)
+    assert moved.occupancy is bounds.occupancy
+    uncut = replace(bounds, keep_plane_unit=None)
+    assert with_other_tables(uncut, table_of(lower)[None]).keep_plane_unit is None
 
 
 def test_largest_component_and_occupancy_region():

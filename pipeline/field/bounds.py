@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import ndimage
@@ -192,10 +192,7 @@ def object_bounds(
         hull_unit = _hull(clip, masks, intr, cfw, params, frustums=False)
     plane = None
     if board_frame and params.clip_table:
-        world = OWN_TABLE[None]
-        if other_tables is not None:
-            world = np.vstack([world, np.asarray(other_tables, float).reshape(-1, 4)])
-        plane = planes_to_unit(world, center, radius)
+        plane = table_planes_unit(other_tables, center, radius)
         unit_occ &= cells_above(plane, occupancy_resolution)
     return ObjectBounds(unit_from_world, center, radius, h_lo, h_hi, unit_occ, lo, hi, len(masks),
                         plane, hull_unit)  # fmt: skip
@@ -207,6 +204,26 @@ def table_of(ref_from_video: np.ndarray) -> np.ndarray:
     object is where n . x + d >= 0."""
     row = np.linalg.inv(np.asarray(ref_from_video, float))[2]  # z_video as a function of x
     return row / np.linalg.norm(row[:3])
+
+
+def table_planes_unit(other_tables: np.ndarray | None, center: np.ndarray,
+                      radius: float) -> np.ndarray:  # fmt: skip
+    """[1 + K, 4] unit-coordinate half-spaces: the board frame's own table, then the other
+    videos' tables (world planes [K, 4], ``table_of``)."""
+    world = OWN_TABLE[None]
+    if other_tables is not None:
+        world = np.vstack([world, np.asarray(other_tables, float).reshape(-1, 4)])
+    return planes_to_unit(world, center, radius)
+
+
+def with_other_tables(bounds: ObjectBounds, other_tables: np.ndarray | None) -> ObjectBounds:
+    """``bounds`` cut at these other tables instead (when it is cut at tables at all); the
+    occupancy is left as it is. The joint field's pose refinement moves the other videos,
+    and their tables with them."""
+    if bounds.keep_plane_unit is None:
+        return bounds
+    return replace(bounds, keep_plane_unit=table_planes_unit(other_tables, bounds.center,
+                                                             bounds.radius))  # fmt: skip
 
 
 def planes_to_unit(planes_world: np.ndarray, center: np.ndarray, radius: float) -> np.ndarray:
