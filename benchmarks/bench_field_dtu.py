@@ -63,6 +63,12 @@ def mean_view_dir(views: list[TrainView]) -> np.ndarray:
     return d / np.linalg.norm(d)
 
 
+def mm_world_stats(stats: dict) -> dict:
+    """mesh_stats' "_mm" figures take the world for metres; DTU's world is millimetres."""
+    return {**stats, "extents_mm": [round(e / 1000, 3) for e in stats["extents_mm"]],
+            "voxel_mm": round(stats["voxel_mm"] / 1000, 4), "world_units": "mm"}  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", type=Path, default=None, help="dtu_scan37 folder")
@@ -134,8 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         "bounds_s": round(bounds_s, 2),
         "extract_s": round(extract_s, 2),
         "final_train_psnr": log[-1]["psnr"] if log else None,
-        # mesh_stats' "_mm" figures assume metres: here the world is DTU's millimetres
-        "mesh": {**mesh_stats(mesh), "world_units": "mm", "resolution": args.resolution},
+        "mesh": {**mm_world_stats(mesh_stats(mesh)), "resolution": args.resolution},
         "bounds": bounds.to_dict(),
         "heldout": {k: {"masked": v["masked"], "frame": v["frame"], "mask_iou_mean":
                         v["mask_iou_mean"]} for k, v in scores.items()},  # fmt: skip
