@@ -154,7 +154,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     # The mesh ends at the other videos' tables where the refinement put them. Training
     # cut the occupancy at the registration's tables, but in whole cells (3 mm on the
     # demo) kept on their side, so the field is trained past a table moved by a ~0.5 mm
-    # correction. At the registration's tables (0.75 deg off, 0.13 after refinement) the
+    # correction. At the registration's tables (0.75 deg off, 0.12 after refinement) the
     # demo box came out 110.49 mm tall, at the refined ones 110.30 (truth 110).
     refined_tables = [table_of(np.asarray(r["ref_from_video"], float))
                       for v, r in refined["videos"].items() if v != reg.reference]  # fmt: skip
