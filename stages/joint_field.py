@@ -151,11 +151,12 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     refined = refined_registration(read_stage_json(Path(inputs["register"]), "register"),
                                    result.video_corrections, bounds.center)  # fmt: skip
     moved = {v: r["refinement"] for v, r in refined["videos"].items() if v != reg.reference}
-    # The mesh ends at the other videos' tables where the refinement put them. Training
-    # cut the occupancy at the registration's tables, but in whole cells (3 mm on the
-    # demo) kept on their side, so the field is trained past a table moved by a ~0.5 mm
-    # correction. At the registration's tables (0.75 deg off, 0.12 after refinement) the
-    # demo box came out 110.49 mm tall, at the refined ones 110.30 (truth 110).
+    # The mesh ends at the other videos' tables where the refinement put them, as in the
+    # refined registration that the later stages use. Training cut the occupancy at the
+    # registration's tables, but in whole cells (3 mm on the demo) kept on their side, so
+    # the field is trained past a table moved by a ~0.5 mm correction. The refinement
+    # levels the demo's top (tilt 0.56 -> 0.12 deg), but its shift along z is no better
+    # than the registration's: heights 110.49 -> 110.30 and 110.26 -> 110.42 mm (truth 110).
     refined_tables = [table_of(np.asarray(r["ref_from_video"], float))
                       for v, r in refined["videos"].items() if v != reg.reference]  # fmt: skip
     bounds = with_other_tables(bounds, np.array(refined_tables) if refined_tables else None)
