@@ -154,9 +154,10 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     # The mesh ends at the other videos' tables where the refinement put them, as in the
     # refined registration that the later stages use. Training cut the occupancy at the
     # registration's tables, but in whole cells (3 mm on the demo) kept on their side, so
-    # the field is trained past a table moved by a ~0.5 mm correction. The refinement
-    # levels the demo's top (tilt 0.56 -> 0.12 deg), but its shift along z is no better
-    # than the registration's: heights 110.49 -> 110.30 and 110.26 -> 110.42 mm (truth 110).
+    # the field is trained past a table moved by a ~0.5 mm correction. Heights, at the
+    # registration's tables -> the refined ones: HOPE soup 84.87 -> 83.63 mm (truth 83.55);
+    # demo box 110.49 -> 110.30 and 110.26 -> 110.42 (truth 110: the refinement levels its
+    # top, tilt 0.4-0.56 -> 0.12 deg, but its shift in z is no better there).
     refined_tables = [table_of(np.asarray(r["ref_from_video"], float))
                       for v, r in refined["videos"].items() if v != reg.reference]  # fmt: skip
     bounds = with_other_tables(bounds, np.array(refined_tables) if refined_tables else None)
