@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.field.bounds import object_bounds, table_of, with_other_tables
+from pipeline.field.bounds import object_bounds, other_tables, with_other_tables
 from pipeline.field.config import config_dict, resolve_preset
 from pipeline.field.train import train_field
 from pipeline.geometry import rotation_angle_deg
@@ -124,14 +124,13 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     # every other video's table (registered into this frame): the upright video's masks
     # leave a dome above the can's top (7 mm at the default preset), the flipped video
     # stood it on its rim.
-    others = [table_of(t) for v, t in reg.ref_from_video.items() if v != reg.reference]
     bounds = object_bounds(  # no clip hull: only the per-video partial meshes are cut
         [v.mask for v in views], [v.intrinsics for v in views],
         np.stack([v.cam_from_world for v in views]),
         bounds_params.model_copy(update={"clip_resolution": 0}), board_frame=True,
         occupancy_resolution=cfg.occupancy_resolution,
         unit_from_world=None if warm is None else np.asarray(warm[1]["unit_from_world"], float),
-        other_tables=np.array(others) if others else None,
+        other_tables=other_tables(reg.ref_from_video, reg.reference),
     )  # fmt: skip
     work = Path(inputs.get("work") or DEFAULT_WORK)
     start = bounds_start(bounds)
@@ -158,9 +157,8 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     # registration's tables -> the refined ones: HOPE soup 84.87 -> 83.63 mm (truth 83.55);
     # demo box 110.49 -> 110.30 and 110.26 -> 110.42 (truth 110: the refinement levels its
     # top, tilt 0.4-0.56 -> 0.12 deg, but its shift in z is no better there).
-    refined_tables = [table_of(np.asarray(r["ref_from_video"], float))
-                      for v, r in refined["videos"].items() if v != reg.reference]  # fmt: skip
-    bounds = with_other_tables(bounds, np.array(refined_tables) if refined_tables else None)
+    refined_from = {v: r["ref_from_video"] for v, r in refined["videos"].items()}
+    bounds = with_other_tables(bounds, other_tables(refined_from, reg.reference))
     for v, r in moved.items():
         log.info("joint_field: %s registration refined by %.3f deg, object centre moved "
                  "%.3f mm", v, r["rotation_deg"], r["center_shift_mm"])  # fmt: skip

@@ -206,6 +206,13 @@ def table_of(ref_from_video: np.ndarray) -> np.ndarray:
     return row / np.linalg.norm(row[:3])
 
 
+def other_tables(ref_from_video: dict, reference: str) -> np.ndarray | None:
+    """[K, 4] world planes (``table_of``) of every video's table but the reference's, from
+    each video's ref_from_video [4, 4]; None when there is no other video."""
+    rows = [table_of(t) for v, t in ref_from_video.items() if v != reference]
+    return np.array(rows) if rows else None
+
+
 def table_planes_unit(other_tables: np.ndarray | None, center: np.ndarray,
                       radius: float) -> np.ndarray:  # fmt: skip
     """[1 + K, 4] unit-coordinate half-spaces: the board frame's own table, then the other
