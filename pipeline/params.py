@@ -225,6 +225,9 @@ class FieldParams(Section):
     pose_refine_lr: float | None = Field(None, ge=0, description="per-video pose refinement "
                                          "in a joint field (0: off)")  # fmt: skip
     pose_refine_from_step: int | None = Field(None, ge=0)
+    pose_refine_min_info: float | None = Field(None, ge=0, le=1, description="directions of "
+                                               "a correction the shape hardly constrains "
+                                               "are damped below this (0: off)")  # fmt: skip
     # execution
     compile: bool | None = Field(None, description="torch.compile the field (never required)")
     autocast: Literal["off", "bf16", "fp16"] | None = Field(None, description="CUDA only")

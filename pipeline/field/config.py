@@ -109,6 +109,10 @@ class FieldConfig:
     # demo's registration from 0.74 deg / 0.64 mm to 0.11 deg / 0.17 mm at 640 x 480
     pose_refine_lr: float = 5e-4
     pose_refine_from_step: int = 200
+    # a correction's directions whose surface information is under this share of the
+    # strongest's are slowed in proportion (poses.py; 0: off). Measured in training: the
+    # HOPE soup can's turn about its axis ~0.02 (10x slower; it drifted 3 deg unfiltered)
+    pose_refine_min_info: float = 0.2
     # execution
     compile: bool = False
     autocast: Literal["off", "bf16", "fp16"] = "off"  # only ever used on CUDA

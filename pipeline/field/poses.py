@@ -15,6 +15,18 @@ sdf(x') = sdf(x) + grad(x) . (x' - x) with x' = x in value. That is exact to fir
 order, and ``reference_pose_grad`` checks it against plain autograd through the
 field. The colour's own dependence on position is left out: the mask and the
 SDF-driven weights of the colour loss are what align the silhouettes.
+
+So the corrections can only be as good as the shape constrains them: a can turned
+about its own axis has the same SDF, and Adam (which scales every coordinate's step
+to its own gradient's size) turns that direction's noise into a full-speed drift
+(measured: the HOPE soup's flip went from 0.82 to 3.54 deg, a turn about the can's
+axis). Each step is therefore filtered by the shape's point-to-plane information,
+as in ICP's degeneracy analysis (Zhang & Singh 2016): d sdf(R x + t) = (x x n) . w +
+n . t at a surface sample, so H = sum w J^T J with J = [x x n, n]. A direction whose
+eigenvalue is a share r < ``min_info`` of the largest moves r / min_info as fast.
+Weakest shares measured in training: the soup's turn 0.015-0.02, the demo box's (its
+vertical turn, 0.11 on the true mesh) 0.19-0.21. With min_info 0.2 the soup's flip
+stays at 0.87 deg (registration 0.82) and the box's goes 1.26 -> 0.18 deg (was 0.12).
 """
 
 from __future__ import annotations
@@ -33,11 +45,17 @@ def skew(w: torch.Tensor) -> torch.Tensor:  # [K, 3] -> [K, 3, 3]
 class VideoPoses(torch.nn.Module):
     """Rigid corrections of videos 1..V-1 (video 0 is the reference: identity).
 
-    ``delta`` [V - 1, 6]: axis-angle (radians), then translation (unit lengths)."""
+    ``delta`` [V - 1, 6]: axis-angle (radians), then translation (unit lengths).
+    ``info`` [V - 1, 6, 6] and ``r2`` [V - 1]: running means of each video's surface
+    information J^T J and squared radius |x|^2 (``observe``), for ``keep_observable``."""
 
-    def __init__(self, n_videos: int):
+    def __init__(self, n_videos: int, min_info: float = 0.0):
         super().__init__()
-        self.delta = torch.nn.Parameter(torch.zeros(max(n_videos - 1, 0), 6))
+        k = max(n_videos - 1, 0)
+        self.delta = torch.nn.Parameter(torch.zeros(k, 6))
+        self.min_info = min_info
+        self.register_buffer("info", torch.zeros(k, 6, 6))
+        self.register_buffer("r2", torch.zeros(k))
 
     def matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(R [V, 3, 3], t [V, 3]) with the reference's identity first (differentiable)."""
@@ -77,6 +95,66 @@ class VideoPoses(torch.nn.Module):
             c[:3, :3] = orthonormal(c[:3, :3])  # the similarity's scale cancels
             out.append(c)
         return out
+
+
+    @torch.no_grad()
+    def observe(self, x: torch.Tensor, grad: torch.Tensor, weight: torch.Tensor,
+                video: torch.Tensor, decay: float = 0.9) -> None:  # fmt: skip
+        """Fold this step's samples (x, SDF gradient [n, 3], render weight [n], video [n])
+        into each corrected video's running information (the reference's are dropped)."""
+        k = len(self.delta)
+        keep = (video > 0) & (weight > 0)
+        if not k or not bool(keep.any()):
+            return
+        x, w, v = x[keep].float(), weight[keep].float(), video[keep] - 1
+        n = torch.nn.functional.normalize(grad[keep].float(), dim=-1)
+        j = torch.cat([torch.cross(x, n, dim=-1), n], -1)  # [n, 6]
+        w_sum = torch.zeros(k, device=x.device).index_add_(0, v, w)
+        seen = w_sum > 0
+        h = torch.zeros(k, 6, 6, device=x.device).index_add_(
+            0, v, w[:, None, None] * j[:, :, None] * j[:, None, :])
+        r2 = torch.zeros(k, device=x.device).index_add_(0, v, w * (x * x).sum(-1))
+        h, r2 = h / w_sum.clamp_min(1e-12)[:, None, None], r2 / w_sum.clamp_min(1e-12)
+        first = seen & (self.r2 == 0)  # no running mean yet: start at this step's
+        for buf, new in ((self.info, h), (self.r2, r2)):
+            mixed = torch.where(first.view(-1, *[1] * (new.dim() - 1)), new,
+                                decay * buf + (1 - decay) * new)  # fmt: skip
+            buf.copy_(torch.where(seen.view(-1, *[1] * (new.dim() - 1)), mixed, buf))
+
+    def _scaled_information(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(s [K, 6], H_u [K, 6, 6]) in u = s * delta, rotation times the RMS radius:
+        J_u = J / s, so H_u = H / (s s^T) (float64: the weakest eigenvalues are small)."""
+        rho = self.r2.double().clamp_min(1e-12).sqrt()[:, None]  # [K, 1]
+        s = torch.cat([rho.expand(-1, 3), torch.ones_like(rho).expand(-1, 3)], -1)
+        return s, self.info.double() / (s[:, :, None] * s[:, None, :])
+
+    @torch.no_grad()
+    def observable_step(self, step: torch.Tensor) -> torch.Tensor:
+        """``step`` [V - 1, 6] of delta, each eigen-direction of the information (rotation
+        in units of the surface's RMS radius, so the split does not depend on the unit
+        frame's scale) scaled by min(1, eigenvalue / (min_info * largest))."""
+        if self.min_info <= 0 or not len(step):
+            return step
+        s, h = self._scaled_information()
+        lam, vec = torch.linalg.eigh(h)  # ascending
+        top = lam[:, -1:].clamp_min(1e-300)
+        f = (lam / top / self.min_info).clamp(0.0, 1.0)
+        du = torch.einsum("kij,kj,klj,kl->ki", vec, f, vec, s * step.double())
+        seen = (self.r2 > 0) & (lam[:, -1] > 0)  # a video not observed yet: unfiltered
+        return torch.where(seen[:, None], (du / s).to(step.dtype), step)
+
+    @torch.no_grad()
+    def weakest_information(self) -> float:
+        """The smallest ratio eigenvalue / largest over the corrected videos (log)."""
+        if not len(self.delta) or not bool((self.r2 > 0).all()):
+            return float("nan")
+        lam = torch.linalg.eigvalsh(self._scaled_information()[1])
+        return float((lam[:, 0] / lam[:, -1].clamp_min(1e-300)).min())
+
+    @torch.no_grad()
+    def keep_observable(self, before: torch.Tensor) -> None:
+        """After an optimiser step from ``before``: keep only its observable part."""
+        self.delta.copy_(before + self.observable_step(self.delta - before))
 
 
 def orthonormal(r: np.ndarray) -> np.ndarray:

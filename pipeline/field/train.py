@@ -39,7 +39,7 @@ from pipeline.params import FieldParams
 
 __all__ = ["TrainResult", "TrainView", "pick_device", "train_field"]
 
-STATE_VERSION = 1
+STATE_VERSION = 2  # 2: the pose refinement keeps its information buffers
 HULL_FIT_RESOLUTION = 128  # grid of the warm start's target (strictly carved hull)
 BUCKET_FILL = 0.9  # background_rays "always": the batch fills this much of the bucket
 
@@ -129,7 +129,8 @@ class _Trainer:
     def _init_poses(self) -> None:
         self.poses, self.pose_opt = None, None
         if self.cfg.pose_refine_lr > 0 and len(self.views.video_names) > 1:
-            self.poses = VideoPoses(len(self.views.video_names)).to(self.dev)
+            self.poses = VideoPoses(len(self.views.video_names),
+                                    self.cfg.pose_refine_min_info).to(self.dev)
             self.pose_opt = torch.optim.Adam(self.poses.parameters(), lr=self.cfg.pose_refine_lr,
                                              betas=(0.9, 0.99))  # fmt: skip
 
@@ -172,7 +173,7 @@ class _Trainer:
             "log": list(self.log),
             "hull_fit_abs_err": self.hull_fit_err,
             "poses": None if self.poses is None else {
-                "delta": self.poses.delta.detach().cpu().clone(),
+                "module": {k: v.detach().cpu().clone() for k, v in self.poses.state_dict().items()},
                 "optimizer": copy.deepcopy(self.pose_opt.state_dict())},
         }
 
@@ -191,8 +192,7 @@ class _Trainer:
         self.log = list(state["log"])
         self.hull_fit_err = state.get("hull_fit_abs_err")
         if self.poses is not None:
-            with torch.no_grad():
-                self.poses.delta.copy_(state["poses"]["delta"])
+            self.poses.load_state_dict(state["poses"]["module"])
             self.pose_opt.load_state_dict(state["poses"]["optimizer"])
 
     # ------------------------------------------------------------------ one step
@@ -271,6 +271,8 @@ class _Trainer:
         alpha = neus_alpha(sdf, grad, dirs, inv_s,
                            2.0 / cfg.march_steps, cos_anneal)  # fmt: skip
         w = composite(alpha, s.ray, n_rays)
+        if self.refining_poses():  # what the shape constrains of each video's correction
+            self.poses.observe(s.x, grad, w.detach(), rays["video"][s.ray])
         acc = rgba_sums(w, rgb[:, :3], s.ray, n_rays)
         terms = losses(cfg, rays, s.ray_ok, acc, grad)
         if rgb.shape[1] > 3:
@@ -280,6 +282,7 @@ class _Trainer:
             delta = self.poses.delta.detach()
             row["pose_rot_deg"] = math.degrees(float(delta[:, :3].norm(dim=1).max()))
             row["pose_shift"] = float(delta[:, 3:].norm(dim=1).max())  # unit lengths
+            row["pose_min_info"] = self.poses.weakest_information()  # see poses.py
         # what the bucket's prefix cut left of each ray kind: the background rays come last
         # (measured on the demo's quick fields: none of them kept from step ~450 on)
         shares = torch.bincount(rays["kind"][s.ray], minlength=3).float() / max(n, 1)
@@ -305,7 +308,9 @@ class _Trainer:
             loss.backward()
             self.opt.step()
             if refine:
+                before = self.poses.delta.detach().clone()
                 self.pose_opt.step()
+                self.poses.keep_observable(before)
         self.step += 1
         row = {k: float(v.detach()) for k, v in terms.items()}
         row["psnr"] = -10.0 * math.log10(max(row.pop("mse"), 1e-10))
