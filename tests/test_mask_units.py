@@ -325,3 +325,19 @@ def test_shrink_edges_takes_one_pixel_off_every_side():
     cut = np.zeros((40, 50), bool)
     cut[10:30, :20] = True  # the object leaves the frame on the left
     assert shrink_edges(cut, 1)[11:29, 0].all()  # it still touches the border there
+
+
+def test_stand_on_table_fills_a_foot_not_the_space_under_an_overhang():
+    """A column whose lowest voxel is 2 mm up is filled to the table (the cut foot of an
+    object standing there); under a bar 6 mm up (a banana's belly lying on its side)
+    nothing is."""
+    from pipeline.mask.region import stand_on_table
+
+    grid = VoxelGrid(np.zeros(3), 0.001, (10, 4, 20))  # 1 mm voxels
+    occ = np.zeros(grid.shape, bool)
+    occ[0:3, :, 2:12] = True  # a foot that starts 2 mm up
+    occ[3:10, :, 6:12] = True  # the bar beside it, 6 mm up
+    out = stand_on_table(occ, grid)
+    assert out[0:3, :, 0:12].all()  # filled down to the table
+    assert not out[3:10, :, 0:6].any()  # nothing under the overhang
+    np.testing.assert_array_equal(out[:, :, 6:], occ[:, :, 6:])

@@ -36,6 +36,10 @@ from pipeline.params import MaskParams
 RISE = 3  # an object's cluster rises this many min_height_m above the table
 GROW_ROUNDS = 3  # the first region's box grows at most this often ...
 GROW_FRAC = 0.5  # ... by this share of its size, on each side the region touches
+# The first region's carve (the plain table cue) loses the object's lowest centimetre
+# (too little parallax there): fill that much under it. The masks' hulls fill less
+# (region.stand_on_table).
+FIRST_FILL_M = 0.01
 
 NO_POINTS_HINT = (
     "draw the object's box in one frame (`neuralmeshing select-box <video>`, or set "
@@ -159,7 +163,7 @@ def geometric_region(
             "the table cue leaves nothing standing where the SfM points are: the points are "
             f"not on an object. Set mask.plane_cue: false, or {NO_POINTS_HINT}"
         )
-    return Region(grid, stand_on_table(occ, grid), obj, table=True)
+    return Region(grid, stand_on_table(occ, grid, FIRST_FILL_M), obj, table=True)
 
 
 def _carve_not_table(obj, box, views: list[View], p: MaskParams, cue: TableCue):
@@ -170,7 +174,7 @@ def _carve_not_table(obj, box, views: list[View], p: MaskParams, cue: TableCue):
 
     def not_table_of(i: int, view: View) -> np.ndarray:
         crop = boxes[i]
-        return ~cue.table(i, crop) if crop else np.ones(view.shape, bool)
+        return ~cue.table(i, crop, sure=False) if crop else np.ones(view.shape, bool)
 
     not_table = parallel_map(not_table_of, views, p.n_jobs, "mask: table cue")
     cams = np.stack([v.cam_from_world for v in views])

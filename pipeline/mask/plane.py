@@ -7,6 +7,14 @@ is compared with view i's. The minimum over a few neighbours on both sides of i
 (wide enough for parallax, close enough to see the same table) is small on the table,
 also next to the object where one side hides it. Only textured pixels can tell:
 textureless ones stay undecided (neither table nor object).
+
+GrabCut's sure background (``table(sure=True)``) must never be the object, so there
+the match through the table plane must also be *discriminative*: the same neighbours
+warped through a plane DISCRIM_HEIGHT_M higher must match clearly worse. A smooth,
+evenly coloured surface (a banana: grey-level std ~4.5 over 5 x 5 px, just above
+``texture_min``) matches at every height, so it stays undecided instead of table.
+Measured on the YCB banana's upright video: the object's pixels called table 11.2 %
+-> 0.2 %; the table's own 52.9 % -> 50.4 %.
 """
 
 from __future__ import annotations
@@ -24,6 +32,8 @@ ANGLE_BEST_DEG = 20.0
 BLUR_SIGMA_PX = 1.0
 WINDOW_PX = 5
 OFF_TABLE_FACTOR = 3.0
+DISCRIM_HEIGHT_M = 0.01  # the second plane of the discriminative test ...
+DISCRIM_RATIO = 1.5  # ... must differ this many times more than the table plane
 
 
 def neighbours(views: list[View], centre: np.ndarray) -> list[list[int]]:
@@ -71,9 +81,10 @@ def _upsample(coarse: np.ndarray, box: tuple[slice, slice], nearest: bool = Fals
     return cv2.remap(coarse, mx, my, mode, borderMode=cv2.BORDER_REPLICATE)
 
 
-def plane_points(view: View, box: tuple[slice, slice]) -> tuple[np.ndarray, np.ndarray]:
-    """World points [h', w', 3] where the rays of the crop's coarse grid (_grid) meet z = 0,
-    and which rays do (in front of the camera)."""
+def plane_points(view: View, box: tuple[slice, slice],
+                 height_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """World points [h', w', 3] where the rays of the crop's coarse grid (_grid) meet
+    z = height_m (the table: 0), and which rays do (in front of the camera)."""
     r, c = _grid(box)
     v, u = np.meshgrid(r.astype(np.float64), c.astype(np.float64), indexing="ij")
     xy = normalized_coords(view.intr, u, v)  # [h', w', 2]
@@ -81,7 +92,7 @@ def plane_points(view: View, box: tuple[slice, slice]) -> tuple[np.ndarray, np.n
     d_world = d_cam @ view.cam_from_world[:3, :3]  # R^T d for row vectors
     centre = view.center
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = -centre[2] / d_world[..., 2]
+        t = (height_m - centre[2]) / d_world[..., 2]
     valid = np.isfinite(t) & (t > 0)
     pts = centre + np.where(valid, t, 0.0)[..., None] * d_world
     return pts, valid
@@ -162,7 +173,7 @@ class TableCue:
         self.diff_max = diff_max
         self.texture_min = texture_min
         self._smooth: dict[str, np.ndarray] = {}
-        self._maps: dict[int, tuple[tuple[slice, slice], np.ndarray, np.ndarray]] = {}
+        self._maps: dict[int, dict] = {}  # view -> its crop and maps (_crop)
 
     def prepare(self, n_jobs: int = 1) -> None:
         """Smooth every image up front (threads), not lazily inside the per-view work."""
@@ -175,11 +186,28 @@ class TableCue:
 
     def maps(self, i: int, box: tuple[slice, slice]) -> tuple[np.ndarray, np.ndarray]:
         """(difference, texture) float [H, W] over at least ``box`` (inf / 0 elsewhere)."""
+        m = self._crop(i, box)
+        return m["diff"], m["tex"]
+
+    def above(self, i: int, box: tuple[slice, slice]) -> np.ndarray:
+        """float [H, W]: the difference through the plane DISCRIM_HEIGHT_M up (inf outside
+        ``box``), computed only when asked (the first region's carve does not)."""
+        m = self._crop(i, box)
+        if m["above"] is None:
+            view, crop = self.views[i], m["box"]
+            m["above"] = np.full(view.shape, np.inf, np.float32)
+            others = [self.views[j] for j in self.neighbours[i]]
+            if others:
+                up = plane_points(view, crop, DISCRIM_HEIGHT_M)
+                m["above"][crop] = plane_difference(view, others, crop, self._smooth, up)
+        return m["above"]
+
+    def _crop(self, i: int, box: tuple[slice, slice]) -> dict:
         cached = self._maps.get(i)
-        if cached is not None and _contains(cached[0], box):
-            return cached[1], cached[2]
+        if cached is not None and _contains(cached["box"], box):
+            return cached
         if cached is not None:
-            box = _union(cached[0], box)
+            box = _union(cached["box"], box)
         view = self.views[i]
         diff = np.full(view.shape, np.inf, np.float32)
         tex = np.zeros(view.shape, np.float32)
@@ -187,16 +215,23 @@ class TableCue:
         if others:
             diff[box] = plane_difference(view, others, box, self._smooth)
             tex[box] = texture(view, box)
-        self._maps[i] = (box, diff, tex)
-        return diff, tex
+        self._maps[i] = {"box": box, "diff": diff, "tex": tex, "above": None}
+        return self._maps[i]
 
-    def table(self, i: int, box: tuple[slice, slice], keep_out: np.ndarray | None = None):
+    def table(self, i: int, box: tuple[slice, slice], keep_out: np.ndarray | None = None,
+              sure: bool = True) -> np.ndarray:  # fmt: skip
         """bool [H, W]: textured pixels of the crop whose colour the neighbours confirm
         through the table plane, less ``keep_out`` (bool [H, W]: where the object's lowest
-        part may be, which has too little parallax to tell from the table)."""
+        part may be, which has too little parallax to tell from the table). ``sure``: and
+        the match is discriminative (module doc), as GrabCut's sure background must be;
+        the first region's carve takes the plain test (it needs the table's wide areas,
+        and a smooth object's patches it loses there, the masks' rounds put back)."""
         diff, tex = self.maps(i, box)
         out = np.zeros(diff.shape, bool)
         table = (diff[box] < self.diff_max) & (tex[box] > self.texture_min)
+        if sure:
+            with np.errstate(invalid="ignore"):  # inf x 0 where no neighbour sees the plane
+                table &= self.above(i, box)[box] > DISCRIM_RATIO * diff[box]
         # the object's false "table" pixels are specks (a texture patch that happens to
         # match); the table's are areas: an opening keeps those
         out[box] = cv2.morphologyEx(table.astype(np.uint8), cv2.MORPH_OPEN, disc(2)) > 0

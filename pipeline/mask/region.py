@@ -135,10 +135,13 @@ def with_footprint(points: np.ndarray) -> np.ndarray:
     return np.concatenate([points, feet])
 
 
-def stand_on_table(occupied: np.ndarray, grid: VoxelGrid, fill_m: float = 0.01) -> np.ndarray:
+def stand_on_table(occupied: np.ndarray, grid: VoxelGrid, fill_m: float = 0.003) -> np.ndarray:
     """Columns whose lowest occupied voxel is within ``fill_m`` of the table are filled down
     to it: the object stands on the table, and its lowest millimetres are the ones the
-    table cue (no parallax there) and the masks (table colours alike) may have cut."""
+    table cue (no parallax there) and the masks (table colours alike) may have cut.
+    The masks' hulls fill only a few millimetres: under an object that lies on its side
+    (a banana, 38 mm tall) a 10 mm fill made a skirt of table round its foot that every
+    mask then kept. The first region (geometric.py) fills more."""
     nz = grid.shape[2]
     k = min(nz, int(np.ceil(fill_m / grid.voxel_m)))
     any_low = occupied[:, :, :k].any(axis=2)
