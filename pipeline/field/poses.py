@@ -96,7 +96,6 @@ class VideoPoses(torch.nn.Module):
             out.append(c)
         return out
 
-
     @torch.no_grad()
     def observe(self, x: torch.Tensor, grad: torch.Tensor, weight: torch.Tensor,
                 video: torch.Tensor, decay: float = 0.9) -> None:  # fmt: skip
@@ -115,11 +114,11 @@ class VideoPoses(torch.nn.Module):
             0, v, w[:, None, None] * j[:, :, None] * j[:, None, :])
         r2 = torch.zeros(k, device=x.device).index_add_(0, v, w * (x * x).sum(-1))
         h, r2 = h / w_sum.clamp_min(1e-12)[:, None, None], r2 / w_sum.clamp_min(1e-12)
-        first = seen & (self.r2 == 0)  # no running mean yet: start at this step's
-        for buf, new in ((self.info, h), (self.r2, r2)):
-            mixed = torch.where(first.view(-1, *[1] * (new.dim() - 1)), new,
-                                decay * buf + (1 - decay) * new)  # fmt: skip
-            buf.copy_(torch.where(seen.view(-1, *[1] * (new.dim() - 1)), mixed, buf))
+        # the old mean's weight: none before a first observation, all for a video unseen now
+        keep_old = torch.where(self.r2 > 0, decay, 0.0)
+        keep_old = torch.where(seen, keep_old, 1.0)  # [K]
+        self.info.copy_(keep_old[:, None, None] * self.info + (1 - keep_old[:, None, None]) * h)
+        self.r2.copy_(keep_old * self.r2 + (1 - keep_old) * r2)
 
     def _scaled_information(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(s [K, 6], H_u [K, 6, 6]) in u = s * delta, rotation times the RMS radius:
