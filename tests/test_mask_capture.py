@@ -2,8 +2,8 @@
 
 The committed demo capture (data/capture: procedural box, upright and flipped) goes
 through frames -> sfm -> marker once per session (in a temporary folder), then through
-the mask stage: geometric for both placements, box mode for one. A HOPE soup can
-capture (../shared/data/meshes) is the slow test.
+the mask stage: geometric for both placements, box mode for one. The slow tests: a HOPE
+soup can capture and the Fuze bottle standing on its cap (../shared/data/meshes).
 """
 
 from __future__ import annotations
@@ -256,3 +256,23 @@ def test_geometric_on_hope_soup_can(tmp_path_factory, video):
     outputs = run_mask(inputs, out, video, MaskParams())
     ious = scores(gt, inputs, outputs["masks"], video)
     assert ious.mean() >= 0.95 and ious.min() >= 0.85, np.round(ious, 3)
+
+
+@pytest.mark.slow
+def test_geometric_on_a_bottle_standing_on_its_cap(tmp_path_factory):
+    """The Fuze bottle flipped: 22 cm tall, SfM points only on its lowest 6 cm, so the
+    first region grows upward; it must stop at what half the frames see (it grew 36 cm
+    over the bottle, and the masks' mean IoU was 0.69)."""
+    mesh = require_shared("meshes", "fuze_bottle", "fuze.obj")
+    out = tmp_path_factory.mktemp("fuze")
+    # as `neuralmeshing synth -S synth.object=... -S synth.seed=6`: params.yaml's synth
+    # section (vp9), both placements (the flipped video's trajectory is seeded by its index)
+    synth = load_params(REPO / "params.yaml", "synth")["synth"]
+    synth = synth.model_copy(update={"object": str(mesh), "seed": 6})
+    gt = write_capture(synth, MarkerParams().board, out / "capture", progress=False)
+    inputs = front_end(out / "capture", "flipped", out)
+    outputs = run_mask(inputs, out, "flipped", MaskParams())
+    ious = scores(gt, inputs, outputs["masks"], "flipped")
+    # 0.935 (min 0.84; 0.690 before): the bottle's grey, textureless base is still missed
+    # from above
+    assert ious.mean() >= 0.88, np.round(ious, 3)

@@ -21,7 +21,7 @@ from pipeline.carve import carve_coarse_to_fine
 from pipeline.errors import InputError
 from pipeline.hull import VoxelGrid, project
 from pipeline.mask.plane import TableCue
-from pipeline.mask.propagate import parallel_map
+from pipeline.mask.propagate import MIN_VIEW_FRAC, parallel_map
 from pipeline.mask.region import (
     FIRST_VOXEL_PX,
     Region,
@@ -178,8 +178,14 @@ def _carve_not_table(obj, box, views: list[View], p: MaskParams, cue: TableCue):
 
     not_table = parallel_map(not_table_of, views, p.n_jobs, "mask: table cue")
     cams = np.stack([v.cam_from_world for v in views])
+    # Not-table is no evidence where few views look: over a tall object that the frames
+    # cut off, a voxel is in view of a few frames only, against their backdrop. The Fuze
+    # bottle's growing box kept 36 cm of that over the bottle, so the first masks had the
+    # whole frame to decide in: the low views took the backdrop for object, the high ones
+    # lost the bottle's grey base. Half the frames must see a voxel, as in the hulls.
     occ = carve_coarse_to_fine(grid, not_table, [v.intr for v in views], cams,
-                               max_misses=math.floor(p.hull_miss_frac * len(views)))  # fmt: skip
+                               max_misses=math.floor(p.hull_miss_frac * len(views)),
+                               min_views=max(1, math.ceil(MIN_VIEW_FRAC * len(views))))  # fmt: skip
     return grid, component_with(occ, grid, obj)
 
 
