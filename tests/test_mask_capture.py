@@ -273,6 +273,6 @@ def test_geometric_on_a_bottle_standing_on_its_cap(tmp_path_factory):
     inputs = front_end(out / "capture", "flipped", out)
     outputs = run_mask(inputs, out, "flipped", MaskParams())
     ious = scores(gt, inputs, outputs["masks"], "flipped")
-    # 0.935 (min 0.84; 0.690 before): the bottle's grey, textureless base is still missed
-    # from above
+    # 0.935 (min 0.84; 0.690 before): the bottle's grey base is still missed where it is
+    # seen against the grey backdrop
     assert ious.mean() >= 0.88, np.round(ious, 3)
