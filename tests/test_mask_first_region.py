@@ -2,9 +2,9 @@
 22 cm tall textured cylinder with a plain grey top on a textured table, an even grey
 backdrop past the table, cameras on a low ring (below the top) and a high one. As on the
 Fuze bottle standing on its cap, the "SfM points" lie on its lowest 5 cm only, so the
-region's box must grow upward; what few views see (the space over the cameras, seen
-against the backdrop only) must not be kept, or the first masks decide over the whole
-frame."""
+region's box must grow upward; what few views see (the space over the cylinder: the high
+views frame it out, the low ones see the backdrop there) must not be kept, or the first
+masks decide over the whole frame."""
 
 from __future__ import annotations
 
@@ -45,8 +45,8 @@ def cylinder_hit(o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         z = o[:, 2] + t_side * d[:, 2]
         t_side = np.where((disc > 0) & (t_side > 0) & (z >= 0) & (z <= HEIGHT_M), t_side, np.inf)
         t_top = (HEIGHT_M - o[:, 2]) / d[:, 2]
-    p_top = o + t_top[:, None] * d
-    top_ok = (t_top > 0) & ((p_top[:, :2] ** 2).sum(1) < RADIUS_M**2)
+        p_top = o + t_top[:, None] * d
+        top_ok = (t_top > 0) & ((p_top[:, :2] ** 2).sum(1) < RADIUS_M**2)
     t_top = np.where(top_ok, t_top, np.inf)
     return np.minimum(t_side, t_top), t_top < t_side
 
