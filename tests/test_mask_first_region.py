@@ -97,8 +97,7 @@ def test_first_region_grows_to_a_tall_objects_top_and_no_higher(views):
     cue = TableCue(views, scene_centre(views), p.plane_diff_max, p.plane_texture_min)
     cue.prepare()
     region = geometric.geometric_region(low_points(), views, p, cue)
-    ijk = np.argwhere(region.occupied)
-    xyz = region.grid.origin_m + (ijk + 0.5) * region.grid.voxel_m
+    xyz = region.grid.centers()[region.occupied.ravel()]
     top, half_width = xyz[:, 2].max(), np.abs(xyz[:, :2]).max()
     # 0.263 m and 0.101 m. Keeping what few views see, the region filled its grid to the
     # top (0.364 m) and 0.215 m out: the low views' backdrop over the cylinder, which
