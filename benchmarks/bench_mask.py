@@ -2,6 +2,7 @@
 
     python benchmarks/bench_mask.py            # demo capture + HOPE soup can + DTU (if present)
     python benchmarks/bench_mask.py --quick    # demo capture (procedural box) only
+    python benchmarks/bench_mask.py --quick --capture /tmp/cap_fuze --out /tmp/mask.json
 
 Each capture goes through frames -> sfm -> marker first (untimed, in a temporary folder);
 then the mask method is timed on its own (segment_video: what the stage spends beyond
@@ -92,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--videos", default="upright,flipped")
     ap.add_argument("--quick", action="store_true", help="demo capture only (no HOPE, no DTU)")
+    ap.add_argument("--capture", type=Path, action="append", default=[],
+                    help="also this capture folder (`neuralmeshing synth` layout); repeatable")
     ap.add_argument("--dtu-width", type=int, default=800)
     ap.add_argument("--n-jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "mask.json")
@@ -112,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
             write_capture(synth, MarkerParams().board, tmp / "hope", progress=False)
             report["results"]["hope_alphabet_soup"] = bench_capture(tmp / "hope", tmp / "hw",
                                                                     videos, p)  # fmt: skip
+        for capture in args.capture:
+            report["results"][f"capture_{capture.name}"] = bench_capture(
+                capture, tmp / f"capture_{capture.name}", videos, p)
     if not args.quick:
         report["results"]["dtu_scan37_box"] = bench_dtu(args.dtu_width, 1)
     report["machine"] = {"cpus": os.cpu_count(), "load_avg_before": load_before,
