@@ -27,12 +27,16 @@ FOOTPRINT_MARGIN = 1.5
 ROUNDING_PX = 1.5
 
 
-def _distance_maps(mask: np.ndarray, dilate_px: int) -> tuple[np.ndarray, np.ndarray]:
-    """(distance to the nearest mask pixel, distance to the nearest non-mask pixel) [H, W]."""
+def _distance_maps(
+    mask: np.ndarray, dilate_px: int, abstain: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(distance to the nearest mask or abstaining pixel, distance to the nearest non-mask
+    pixel) [H, W]: a block is out only where neither lies within its footprint."""
     m = mask.astype(np.uint8)
     if dilate_px > 0:
         m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1,) * 2))
-    to_mask = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    not_out = m if abstain is None else m | np.asarray(abstain, np.uint8)
+    to_mask = cv2.distanceTransform(1 - not_out, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     # The image's outside is not mask: pad so distances inside stop at the border.
     padded = cv2.copyMakeBorder(m, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     to_bg = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
@@ -47,7 +51,7 @@ def _test_blocks(centers, reach_m, views, decided) -> np.ndarray:
     (IN: every voxel centre of the block projects into the image and the mask; OUT: into
     the image and outside the mask); returns how many views may see each block [N]."""
     n_near = np.zeros(len(centers), np.int32)
-    for v, (intr, cam, mask, (to_mask, to_bg)) in enumerate(views):
+    for v, (intr, cam, mask, _, (to_mask, to_bg)) in enumerate(views):
         todo = np.flatnonzero(decided[:, v] == UNDECIDED)
         uv, depth = project(centers[todo], intr, cam)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -76,7 +80,7 @@ def _fine_test(centers, views, decided, max_misses: int, min_views: int) -> np.n
     seen = np.count_nonzero(decided != UNDECIDED, axis=1).astype(np.int32)
     misses = np.count_nonzero(decided == OUT, axis=1).astype(np.int32)
     alive = misses <= max_misses
-    for v, (intr, cam, mask, _) in enumerate(views):
+    for v, (intr, cam, mask, abstain, _) in enumerate(views):
         todo = np.flatnonzero(alive & (decided[:, v] == UNDECIDED))
         uv, depth = project(centers[todo], intr, cam)
         col = np.floor(uv[:, 0] + 0.5).astype(np.int64)
@@ -85,6 +89,10 @@ def _fine_test(centers, views, decided, max_misses: int, min_views: int) -> np.n
         ok = (depth > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
         hit = np.zeros(len(todo), bool)
         hit[ok] = mask[row[ok], col[ok]]
+        if abstain is not None:  # outside the mask there, the view does not see the voxel
+            away = np.zeros(len(todo), bool)
+            away[ok] = abstain[row[ok], col[ok]]
+            ok &= hit | ~away
         seen[todo] += ok
         misses[todo] += ok & ~hit
         alive[todo] &= misses[todo] <= max_misses
@@ -101,12 +109,15 @@ def carve_coarse_to_fine(
     min_views: int = 1,
     levels: int = 3,
     within: np.ndarray | None = None,
+    abstain: Sequence[np.ndarray] | None = None,
 ) -> np.ndarray:
     """Occupancy bool grid.shape, equal to ``pipeline.hull.carve`` with the same arguments
     (and ``& within`` if given: only those voxels are candidates, e.g. a looser hull)."""
     n = len(masks)
     if n == 0 or len(intrinsics) not in (1, n) or len(cam_from_world) != n:
         raise ValueError("one camera (and one intrinsics, or a shared one) per mask")
+    if abstain is not None and len(abstain) != n:
+        raise ValueError("one abstain map per mask")
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1,) * 2)
     views = []
     for v, mask in enumerate(masks):
@@ -115,7 +126,8 @@ def carve_coarse_to_fine(
         if m.shape != (intr.height, intr.width):
             raise ValueError(f"mask {v} is {m.shape[::-1]}, camera is {intr.width}x{intr.height}")
         fine = cv2.dilate(m.astype(np.uint8), kernel).astype(bool) if dilate_px > 0 else m
-        views.append((intr, cam_from_world[v], fine, _distance_maps(m, dilate_px)))
+        away = None if abstain is None else np.asarray(abstain[v], bool)
+        views.append((intr, cam_from_world[v], fine, away, _distance_maps(m, dilate_px, away)))
     shape = np.array(grid.shape)
     out = np.zeros(grid.shape, bool)
     step = 2**levels

@@ -126,6 +126,7 @@ def carve(
     max_misses: int = 0,
     dilate_px: int = 0,
     min_views: int = 1,
+    abstain: Sequence[np.ndarray] | None = None,
 ) -> np.ndarray:
     """Occupancy bool [nx, ny, nz] of the visual hull.
 
@@ -134,7 +135,9 @@ def carve(
     see it (its centre projects inside the image, in front of the camera) and at
     most ``max_misses`` of those views put it outside their (dilated) mask. A
     voxel no view sees cannot be confirmed and is removed: bound the grid by what
-    the cameras see. ``max_misses`` > 0 tolerates a few bad masks.
+    the cameras see. ``max_misses`` > 0 tolerates a few bad masks. ``abstain``: per
+    view, bool [H, W] pixels whose "outside the mask" does not count: a voxel that
+    projects there, outside the (dilated) mask, is neither seen nor missed by that view.
     """
     n_views = len(masks)
     if n_views == 0:
@@ -159,6 +162,10 @@ def carve(
         pix, ok = in_image(uv, depth, intr.width, intr.height)
         inside = np.zeros(len(centers), bool)
         inside[ok] = mask[pix[ok, 1], pix[ok, 0]]
+        if abstain is not None:
+            away = np.zeros(len(centers), bool)
+            away[ok] = abstain[v][pix[ok, 1], pix[ok, 0]]
+            ok &= inside | ~away
         seen += ok
         misses += ok & ~inside
     return ((seen >= min_views) & (misses <= max_misses)).reshape(grid.shape)

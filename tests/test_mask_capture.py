@@ -262,7 +262,8 @@ def test_geometric_on_hope_soup_can(tmp_path_factory, video):
 def test_geometric_on_a_bottle_standing_on_its_cap(tmp_path_factory):
     """The Fuze bottle flipped: 22 cm tall, SfM points only on its lowest 6 cm, so the
     first region grows upward; it must stop at what half the frames see (it grew 36 cm
-    over the bottle, and the masks' mean IoU was 0.69)."""
+    over the bottle, and the masks' mean IoU was 0.69). Its plain grey base, on top, is
+    seen against the even backdrop from half-way up: there the smooth pixels abstain."""
     mesh = require_shared("meshes", "fuze_bottle", "fuze.obj")
     out = tmp_path_factory.mktemp("fuze")
     # as `neuralmeshing synth -S synth.object=... -S synth.seed=6`: params.yaml's synth
@@ -273,6 +274,7 @@ def test_geometric_on_a_bottle_standing_on_its_cap(tmp_path_factory):
     inputs = front_end(out / "capture", "flipped", out)
     outputs = run_mask(inputs, out, "flipped", MaskParams())
     ious = scores(gt, inputs, outputs["masks"], "flipped")
-    # 0.935 (min 0.84; 0.690 before): the bottle's grey base is still missed where it is
-    # seen against the grey backdrop
-    assert ious.mean() >= 0.88, np.round(ious, 3)
+    # 0.968 (min 0.93). 0.935 (min 0.84) before smooth pixels abstained where the colours
+    # agree (mask/abstain.py): the grey base was lost where it is seen against the even
+    # backdrop. 0.690 before the first region kept only what half the frames see.
+    assert ious.mean() >= 0.95, np.round(ious, 3)

@@ -51,17 +51,25 @@ def cylinder_hit(o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.minimum(t_side, t_top), t_top < t_side
 
 
-def render() -> list[View]:
+LOW, HIGH = (0.45, 0.12, 0.15), (0.3, 0.45, 0.05)  # ring radius, height, look-at height
+# a third of the views low, looking up at the cylinder against the backdrop
+RINGS = [LOW if i % 3 == 0 else HIGH for i in range(24)]
+
+
+def render(rings=RINGS, top_grey: float = 120.0) -> list[View]:
+    return render_with_masks(rings, top_grey)[0]
+
+
+def render_with_masks(rings=RINGS, top_grey: float = 120.0):
+    """Views on the given rings (radius, height, look-at height), evenly around, with
+    the cylinder's exact masks and those of its top face (bool [H, W] per view)."""
     tex = 255.0 * table_texture(0).astype(np.float64)  # the synthetic captures' table
     size = len(tex)
     intr = Intrinsics(W, H, F, F, (W - 1) / 2, (H - 1) / 2)
     uu, vv = np.meshgrid(np.arange(W), np.arange(H))
-    views = []
-    for i in range(24):
-        a = 2 * np.pi * i / 24
-        # a third of the views low, looking up at the cylinder against the backdrop
-        low = i % 3 == 0
-        r, z, target = (0.45, 0.12, 0.15) if low else (0.3, 0.45, 0.05)
+    views, masks, tops = [], [], []
+    for i, (r, z, target) in enumerate(rings):
+        a = 2 * np.pi * i / len(rings)
         eye = np.array([r * np.cos(a), r * np.sin(a), z])
         cfw = look_at_cam_from_world(eye, np.array([0.0, 0.0, target]))
         o, d = camera_rays(intr, np.linalg.inv(cfw), uu.ravel(), vv.ravel())
@@ -73,11 +81,14 @@ def render() -> list[View]:
         ij = np.clip(((p_table[:, :2] / TABLE_M + 0.5) * size).astype(int), 0, size - 1)
         img = np.where(on_table[:, None], tex[ij[:, 1], ij[:, 0]], BACKDROP)
         p_obj = o + np.where(np.isfinite(t_obj), t_obj, 0)[:, None] * d
-        colour = np.where(on_top[:, None], 120.0, side_colour(p_obj))
-        img = np.where((np.isfinite(t_obj) & (t_obj < t_table))[:, None], colour, img)
+        colour = np.where(on_top[:, None], top_grey, side_colour(p_obj))
+        seen = np.isfinite(t_obj) & (t_obj < t_table)
+        img = np.where(seen[:, None], colour, img)
+        masks.append(seen.reshape(H, W))
+        tops.append((seen & on_top).reshape(H, W))
         views.append(View(f"v{i:02d}", np.clip(img, 0, 255).reshape(H, W, 3).astype(np.uint8),
                           intr, cfw))  # fmt: skip
-    return views
+    return views, masks, tops
 
 
 @pytest.fixture(scope="module")

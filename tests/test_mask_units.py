@@ -65,20 +65,35 @@ def test_project_matches_opencv():
     assert np.array_equal(da, db) and np.abs(a - b).max() < 1e-6
 
 
-@pytest.mark.parametrize("misses,dilate,min_views", [(0, 0, 1), (2, 1, 1), (1, 0, 6)])
-def test_coarse_to_fine_carve_equals_reference(scene, misses, dilate, min_views):
+@pytest.mark.parametrize("misses,dilate,min_views,abstaining",
+                         [(0, 0, 1, False), (2, 1, 1, False), (1, 0, 6, False),
+                          (0, 0, 6, True), (1, 1, 6, True)])  # fmt: skip
+def test_coarse_to_fine_carve_equals_reference(scene, misses, dilate, min_views, abstaining):
     grid, _, cams, masks = scene
     masks = [m.copy() for m in masks]
+    abstain = None
     if misses:
         masks[3][:] = False  # a lost view
         masks[5][40:120, 60:200] = True  # a leaking one
-    ref = carve(grid, masks, [K], cams, max_misses=misses, dilate_px=dilate, min_views=min_views)
+    if abstaining:
+        # views that lost a part there (and pixels of nothing) abstain: the part survives
+        abstain = [np.zeros_like(m) for m in masks]
+        for v in (1, 4, 7):
+            abstain[v][60:140, 100:220] = masks[v][60:140, 100:220]
+            masks[v][60:140, 100:220] = False
+        abstain[9][:30] = True
+    ref = carve(grid, masks, [K], cams, max_misses=misses, dilate_px=dilate, min_views=min_views,
+                abstain=abstain)  # fmt: skip
     fast = carve_coarse_to_fine(grid, masks, [K], cams, max_misses=misses, dilate_px=dilate,
-                                min_views=min_views)  # fmt: skip
+                                min_views=min_views, abstain=abstain)  # fmt: skip
     assert ref.any() and np.array_equal(ref, fast)
+    if abstaining:  # without abstaining the lost part goes
+        plain = carve(grid, masks, [K], cams, max_misses=misses, dilate_px=dilate,
+                      min_views=min_views)  # fmt: skip
+        assert np.count_nonzero(ref & ~plain) > 50
     within = ndimage.binary_dilation(ref, iterations=2) & ~ndimage.binary_erosion(ref)
     strict = carve_coarse_to_fine(grid, masks, [K], cams, max_misses=misses, dilate_px=dilate,
-                                  min_views=min_views, within=within)  # fmt: skip
+                                  min_views=min_views, within=within, abstain=abstain)  # fmt: skip
     assert np.array_equal(strict, ref & within)
 
 

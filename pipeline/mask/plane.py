@@ -239,6 +239,15 @@ class TableCue:
             out &= ~keep_out
         return out
 
+    def textureless(self, i: int, box: tuple[slice, slice]) -> np.ndarray:
+        """bool [H, W]: areas of the crop too smooth for the plane test (texture at most
+        ``texture_min``; an opening keeps areas, not the specks of a textured surface)."""
+        _, tex = self.maps(i, box)
+        out = np.zeros(tex.shape, bool)
+        smooth = (tex[box] <= self.texture_min).astype(np.uint8)
+        out[box] = cv2.morphologyEx(smooth, cv2.MORPH_OPEN, disc(2)) > 0
+        return out
+
     def off_table(self, i: int, box: tuple[slice, slice]) -> np.ndarray:
         """bool [H, W]: textured pixels no neighbour confirms as table by far (difference
         above OFF_TABLE_FACTOR x diff_max): something stands there, or the table there is

@@ -7,7 +7,9 @@ pipeline.hull.carve's rule, coarse-to-fine in carve.py) bounds where the object 
 a *strict* one (inside every mask) eroded is surely object. With the board, the table
 cue (plane.py) adds sure table pixels and, near the strict hull, sure off-table ones,
 and the hull is carved with the masks plus the clear off-table pixels (GrabCut may drop
-object parts coloured like the table; the hull keeps them when all views agree).
+object parts coloured like the table; the hull keeps them when all views agree). Smooth
+pixels outside a mask abstain for the voxels whose colours agree (abstain.py): there
+GrabCut's "not object" is a guess, and their voxels are sure object in the next round.
 Frames are segmented in threads (OpenCV releases the GIL).
 
 The hull is the consistency check along the video: a leak or a miss in one frame does
@@ -31,9 +33,10 @@ from tqdm import tqdm
 from pipeline.carve import carve_coarse_to_fine
 from pipeline.errors import InputError
 from pipeline.hull import largest_component
+from pipeline.mask.abstain import abstaining, saved_by_abstention
 from pipeline.mask.plane import TableCue
 from pipeline.mask.refine import Seeds, clean, seeds_from_projection, segment, work_box
-from pipeline.mask.region import Region, regrid, stand_on_table
+from pipeline.mask.region import Region, regrid, splat_voxels, stand_on_table
 from pipeline.mask.views import View, dilate, erode, splat
 from pipeline.params import MaskParams
 
@@ -80,19 +83,26 @@ def hull_of(
     miss_frac: float,
     dilate_px: int = 1,
     inside: bool = False,
+    abstain: list[np.ndarray] | None = None,
 ) -> Region:
     """The region's grid carved by the masks (largest 26-connected part): it may grow
-    past the previous occupancy, up to the grid's bounds (``inside``: it may not)."""
+    past the previous occupancy, up to the grid's bounds (``inside``: it may not).
+    ``abstain``: per view, the smooth pixels where being outside the mask is no evidence
+    for photo-consistent voxels (pipeline.mask.abstain)."""
     keep = carving_views(masks)
     views, masks = [views[i] for i in keep], [masks[i] for i in keep]
+    abstain = None if abstain is None else [abstain[i] for i in keep]
     cams = np.stack([v.cam_from_world for v in views])
     # A voxel few views see is unconfirmed: it may lie far behind the object from a low
     # view, outside the others' images (the object itself is what a capture looks at).
-    occ = carve_coarse_to_fine(region.grid, masks, [v.intr for v in views], cams,
-                               max_misses=math.floor(miss_frac * len(views)),
-                               dilate_px=dilate_px,
-                               min_views=max(1, math.ceil(MIN_VIEW_FRAC * len(views))),
-                               within=region.occupied if inside else None)  # fmt: skip
+    args = dict(max_misses=math.floor(miss_frac * len(views)), dilate_px=dilate_px,
+                min_views=max(1, math.ceil(MIN_VIEW_FRAC * len(views))),
+                within=region.occupied if inside else None)  # fmt: skip
+    occ = carve_coarse_to_fine(region.grid, masks, [v.intr for v in views], cams, **args)
+    saved = np.zeros_like(occ)
+    if abstain is not None:
+        saved = saved_by_abstention(region.grid, views, masks, abstain, occ, **args)
+        occ |= saved
     occ = largest_component(occ)
     if region.table and occ.any():
         occ = stand_on_table(occ, region.grid)
@@ -101,7 +111,9 @@ def hull_of(
             "the frames' masks have no 3D region in common (visual hull empty): the cameras "
             "do not fit the images, or the object is not where the seeds put it"
         )
-    return region.with_occupied(occ)
+    out = region.with_occupied(occ)
+    out.saved = region.grid.origin_m + (np.argwhere(saved & occ) + 0.5) * region.grid.voxel_m
+    return out
 
 
 def carving_views(masks: list[np.ndarray]) -> list[int]:
@@ -114,12 +126,17 @@ def carving_views(masks: list[np.ndarray]) -> list[int]:
 
 
 def hull_seeds(
-    view: View, loose: Region, strict: Region, band_px: int, erode_px: int
-) -> Seeds:
+    view: View, loose: Region, strict: Region, band_px: int, erode_px: int,
+    abstained: np.ndarray | None = None,
+) -> Seeds:  # fmt: skip
     """Seeds from two hulls of the last masks: the loose one (a few views may disagree)
-    bounds the object, the strict one (inside every mask) eroded is surely object."""
+    bounds the object, the strict one (inside every mask) eroded is surely object, and so
+    are the smooth pixels the last mask left out (``abstained``) where the loose hull's
+    voxels that only the other views' colours kept project (pipeline.mask.abstain)."""
     sil = loose.silhouette(view)
     sure = erode(strict.silhouette(view), erode_px)
+    if abstained is not None and len(loose.saved):
+        sure |= erode(splat_voxels(loose.saved, loose.grid.voxel_m, view), 1) & abstained
     if len(loose.points):
         sure |= splat(loose.points, view, 1)
     return seeds_from_projection(sil, band_px, sure=sure)
@@ -141,18 +158,19 @@ def refine(
     rounds: list[dict] = []
     masks: list[np.ndarray] = []
     carve_masks: list[np.ndarray] = []
+    abstain: list[np.ndarray] | None = None
     strict = region
     n_rounds = 1 + p.hull_iterations + extra_rounds
     for r in range(n_rounds):
         t0 = time.perf_counter()
         if r > 0:
-            # a grid fitted to the last hull: finer voxels, silhouettes closer to the masks
             # a grid fitted to the region: finer voxels, silhouettes closer to the masks
             region = regrid(region, p.voxels, views)
-            region = hull_of(region, views, carve_masks, p.hull_miss_frac)
-            strict = hull_of(region, views, carve_masks, 0.0, dilate_px=0, inside=True)
+            region = hull_of(region, views, carve_masks, p.hull_miss_frac, abstain=abstain)
+            strict = hull_of(region, views, carve_masks, 0.0, dilate_px=0, inside=True,
+                             abstain=abstain)  # fmt: skip
 
-        def seeds_of(i: int, view: View, r=r, region=region, strict=strict) -> Seeds:
+        def seeds_of(i: int, view: View, r=r, region=region, strict=strict, ab=abstain) -> Seeds:
             if r == 0:
                 sil = region.silhouette(view)
                 if first_seeds is not None:
@@ -161,23 +179,26 @@ def refine(
                     sure = splat(region.points, view, 1) if len(region.points) else None
                     s = seeds_from_projection(sil, p.band_px, sure=sure)
             else:
-                s = hull_seeds(view, region, strict, max(2, p.band_px // 2), p.fg_erode_px)
+                s = hull_seeds(view, region, strict, max(2, p.band_px // 2), p.fg_erode_px,
+                               None if ab is None else ab[i])  # fmt: skip
                 s = with_off_table_sure(s, i, cue, region, strict.silhouette(view))
             return limit(with_table(s, i, cue, region), allowed.get(i))
 
         def work(i: int, view: View, seeds_of=seeds_of, region=region) -> tuple[np.ndarray, ...]:
             seeds = seeds_of(i, view)
             mask = segment(view.image, seeds, p.grabcut_iters)
-            return mask, with_off_table(mask, seeds, i, cue, region)
+            carve = with_off_table(mask, seeds, i, cue, region)
+            return mask, carve, abstaining(carve, seeds, i, cue, region)
 
         out = parallel_map(work, views, p.n_jobs, f"mask: round {r + 1}/{n_rounds}")
-        masks = [m for m, _ in out]
-        carve_masks = [c for _, c in out]
+        masks = [m for m, _, _ in out]
+        carve_masks = [c for _, c, _ in out]
+        abstain = None if cue is None or not region.table else [a for _, _, a in out]
         rounds.append({"round": r, "voxels": int(region.occupied.sum()),
                        "voxel_m": region.grid.voxel_m,
                        "mean_area_px": float(np.mean([m.sum() for m in masks])),
                        "wall_s": round(time.perf_counter() - t0, 3)})  # fmt: skip
-    return check_consistency(views, region, masks, p, allowed, rounds, cue)
+    return check_consistency(views, region, masks, p, allowed, rounds, cue, abstain)
 
 
 def with_table(seeds: Seeds, i: int, cue: TableCue | None, region: Region) -> Seeds:
@@ -231,18 +252,19 @@ def check_consistency(
     allowed: dict[int, np.ndarray],
     rounds: list[dict],
     cue: TableCue | None = None,
+    abstain: list[np.ndarray] | None = None,
 ) -> Refined:
     """Cut each mask to the hull of all masks (what most views agree on) and score its
     agreement with the hull (``agreement``); redo the frames below
     ``consistency_min`` from tight seeds of the hulls and keep the better."""
     t0 = time.perf_counter()
-    loose = hull_of(region, views, masks, p.hull_miss_frac)
+    loose = hull_of(region, views, masks, p.hull_miss_frac, abstain=abstain)
     sils = parallel_map(lambda i, v: loose.silhouette(v), views, p.n_jobs, "mask: hull check")
     scores = np.array([agreement(m, s) for m, s in zip(masks, sils, strict=True)])
     masks = [clean(m & dilate(s, 1)) if m.any() else m for m, s in zip(masks, sils, strict=True)]
     retried = [int(i) for i in np.flatnonzero(scores < p.consistency_min)]
     if retried:
-        strict = hull_of(loose, views, masks, 0.0, dilate_px=0, inside=True)
+        strict = hull_of(loose, views, masks, 0.0, dilate_px=0, inside=True, abstain=abstain)
     for i in retried:
         v = views[i]
         seeds = hull_seeds(v, loose, strict, 2, p.fg_erode_px)

@@ -25,6 +25,9 @@ class Region:
     occupied: np.ndarray  # bool grid.shape
     points: np.ndarray  # [N, 3] world points on the object (may be empty)
     table: bool = False  # world z = 0 is the table the object stands on
+    # [K, 3] centres of the occupied voxels only photo-consistent abstentions kept
+    # (pipeline.mask.abstain); empty unless the last carve had them
+    saved: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     _shell: np.ndarray | None = field(default=None, repr=False)  # [M, 3] cache
 
     def shell_points(self) -> np.ndarray:
