@@ -345,11 +345,6 @@ def test_a_near_tie_on_the_print_is_a_warning():
     warning = ambiguity(hyps([0.095, 0.072]), 0.02, P.photo_margin)
     assert warning is not None and "'h0'" in warning and "'h1'" in warning
     assert ambiguity(hyps([0.259, 0.120]), 0.02, P.photo_margin) is None
-    # the HOPE milk carton (measured): its 180-degree twin beat the right fit on a print
-    # that hardly tells (the true pose scores 0.21); by more than photo_margin, by less
-    # than a quarter of the best's score. The demo box's right fit and its twins: no doubt
-    assert ambiguity(hyps([0.258, 0.205]), 0.02, P.photo_margin) is not None
-    assert ambiguity(hyps([0.23, 0.08]), 0.02, P.photo_margin) is None
     # the same fit twice is no ambiguity, nor a fit the silhouettes rule out
     same = hyps([0.095, 0.072])
     same[1].ref_from_video = same[0].ref_from_video

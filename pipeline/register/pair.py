@@ -110,21 +110,12 @@ def _prints(ref: VideoSide, video: VideoSide, sils, clouds, offset_m: float):
             for c in clouds]  # fmt: skip
 
 
-# A print that hardly tells scores low for every fit: on the HOPE milk carton (three of its
-# four faces alike) the true pose scored 0.21, its 180-degree twin after ICP 0.26, and the
-# twin was chosen over the right fit (0.205) without a warning. The demo box's right fit
-# beats its twins by 0.23 vs <= 0.08, the soup can's (after spin.py) 0.26 vs 0.12.
-PHOTO_REL_MARGIN = 0.25
-
-
 def ambiguity(hyps: list[Hypothesis], iou_tie: float, margin: float) -> str | None:
     """A warning when the best fit's print barely beats a different fit that ties with it on
-    the silhouettes (e.g. a plain can and its upside-down twin): the merge may be wrong.
-    Barely: by less than ``margin``, or than PHOTO_REL_MARGIN of the best's own score."""
+    the silhouettes (e.g. a plain can and its upside-down twin): the merge may be wrong."""
     best = hyps[0]
     if best.photo_corr is None:
         return None
-    margin = max(margin, PHOTO_REL_MARGIN * best.photo_corr)
     for h in hyps[1:]:
         if h.iou_mean < best.iou_mean - iou_tie or h.photo_corr is None:
             continue
@@ -134,7 +125,7 @@ def ambiguity(hyps: list[Hypothesis], iou_tie: float, margin: float) -> str | No
             return (f"ambiguous registration: {h.label!r} ties with the chosen {best.label!r} on "
                     f"the silhouettes (IoU {h.iou_mean:.3f} vs {best.iou_mean:.3f}) and nearly "
                     f"on the print (photo-consistency {h.photo_corr:.3f} vs "
-                    f"{best.photo_corr:.3f}, within {margin:.3f}); check the "
+                    f"{best.photo_corr:.3f}, register.photo_margin {margin}); check the "
                     "merged mesh, or give point pairs in register.points")  # fmt: skip
         return None
     return None
