@@ -159,7 +159,7 @@ def carve_coarse_to_fine(
     if within is not None:
         keep = within[tuple(blocks.T)]
         blocks, decided = blocks[keep], decided[keep]
-    centers = grid.origin_m + (blocks + 0.5) * grid.voxel_m
+    centers = grid.centers_of(blocks)
     survive = _fine_test(centers, views, decided, max_misses, min_views)
     out[tuple(blocks[survive].T)] = True
     return out if within is None else out & within

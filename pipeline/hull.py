@@ -54,6 +54,10 @@ class VoxelGrid:
         x, y, z = np.meshgrid(*self.axes(), indexing="ij")
         return np.stack([x, y, z], -1).reshape(-1, 3)
 
+    def centers_of(self, idx: np.ndarray) -> np.ndarray:
+        """Centres [N, 3] of the voxels with integer indices idx [N, 3]."""
+        return self.origin_m + (np.asarray(idx) + 0.5) * self.voxel_m
+
     def index_of(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Voxel index [N, 3] of each point and whether it lies inside the grid [N]."""
         ijk = np.floor((np.asarray(points) - self.origin_m) / self.voxel_m).astype(np.int64)

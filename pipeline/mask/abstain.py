@@ -92,6 +92,6 @@ def saved_by_abstention(
     idx = np.argwhere(loose & ~carved)  # [N, 3]
     out = np.zeros(grid.shape, bool)
     if len(idx):
-        keep = photo_consistent(grid.origin_m + (idx + 0.5) * grid.voxel_m, views, masks, abstain)
+        keep = photo_consistent(grid.centers_of(idx), views, masks, abstain)
         out[tuple(idx[keep].T)] = True
     return out

@@ -21,7 +21,7 @@ from pipeline.carve import carve_coarse_to_fine
 from pipeline.errors import InputError
 from pipeline.hull import VoxelGrid, project
 from pipeline.mask.plane import TableCue
-from pipeline.mask.propagate import MIN_VIEW_FRAC, parallel_map
+from pipeline.mask.propagate import min_views, parallel_map
 from pipeline.mask.region import (
     FIRST_VOXEL_PX,
     Region,
@@ -185,7 +185,7 @@ def _carve_not_table(obj, box, views: list[View], p: MaskParams, cue: TableCue):
     # lost the bottle's grey base. Half the frames must see a voxel, as in the hulls.
     occ = carve_coarse_to_fine(grid, not_table, [v.intr for v in views], cams,
                                max_misses=math.floor(p.hull_miss_frac * len(views)),
-                               min_views=max(1, math.ceil(MIN_VIEW_FRAC * len(views))))  # fmt: skip
+                               min_views=min_views(len(views)))  # fmt: skip
     return grid, component_with(occ, grid, obj)
 
 

@@ -96,7 +96,7 @@ def hull_of(
     # A voxel few views see is unconfirmed: it may lie far behind the object from a low
     # view, outside the others' images (the object itself is what a capture looks at).
     args = dict(max_misses=math.floor(miss_frac * len(views)), dilate_px=dilate_px,
-                min_views=max(1, math.ceil(MIN_VIEW_FRAC * len(views))),
+                min_views=min_views(len(views)),
                 within=region.occupied if inside else None)  # fmt: skip
     occ = carve_coarse_to_fine(region.grid, masks, [v.intr for v in views], cams, **args)
     saved = np.zeros_like(occ)
@@ -111,9 +111,12 @@ def hull_of(
             "the frames' masks have no 3D region in common (visual hull empty): the cameras "
             "do not fit the images, or the object is not where the seeds put it"
         )
-    out = region.with_occupied(occ)
-    out.saved = region.grid.origin_m + (np.argwhere(saved & occ) + 0.5) * region.grid.voxel_m
-    return out
+    return region.with_occupied(occ, region.grid.centers_of(np.argwhere(saved & occ)))
+
+
+def min_views(n_views: int) -> int:
+    """The views a hull voxel must be in view of (MIN_VIEW_FRAC of them)."""
+    return max(1, math.ceil(MIN_VIEW_FRAC * n_views))
 
 
 def carving_views(masks: list[np.ndarray]) -> list[int]:
@@ -193,7 +196,8 @@ def refine(
         out = parallel_map(work, views, p.n_jobs, f"mask: round {r + 1}/{n_rounds}")
         masks = [m for m, _, _ in out]
         carve_masks = [c for _, c, _ in out]
-        abstain = None if cue is None or not region.table else [a for _, _, a in out]
+        abstain = [a for _, _, a in out]  # None each without the table cue (abstaining)
+        abstain = None if any(a is None for a in abstain) else abstain
         rounds.append({"round": r, "voxels": int(region.occupied.sum()),
                        "voxel_m": region.grid.voxel_m,
                        "mean_area_px": float(np.mean([m.sum() for m in masks])),

@@ -34,7 +34,7 @@ class Region:
         """[M, 3] centres of the occupied voxels on the surface (computed once)."""
         if self._shell is None:
             idx = np.argwhere(shell(self.occupied))  # [M, 3]
-            self._shell = self.grid.origin_m + (idx + 0.5) * self.grid.voxel_m
+            self._shell = self.grid.centers_of(idx)
         return self._shell
 
     def silhouette(self, view: View) -> np.ndarray:
@@ -50,8 +50,9 @@ class Region:
         # the cut face of the slab is not on the shell: fill the slab's outline
         return splat_voxels(low, self.grid.voxel_m, view)
 
-    def with_occupied(self, occupied: np.ndarray) -> Region:
-        return Region(self.grid, occupied, self.points, self.table)
+    def with_occupied(self, occupied: np.ndarray, saved: np.ndarray | None = None) -> Region:
+        return Region(self.grid, occupied, self.points, self.table,
+                      np.zeros((0, 3)) if saved is None else saved)  # fmt: skip
 
 
 def splat_voxels(centers: np.ndarray, voxel_m: float, view: View) -> np.ndarray:
