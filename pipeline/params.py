@@ -430,6 +430,28 @@ class RegisterParams(Section):
         0.03, ge=0, description="a different fit tied on silhouettes whose photo-consistency "
         "is within this of the best's: an 'ambiguous registration' warning"
     )
+    # SIFT keypoints of the frames, lifted onto each partial mesh and matched across the
+    # videos (pipeline/register/features.py): they decide between fits tied on the
+    # silhouettes when one has clearly more matched places than every other
+    feature_views: int = Field(16, ge=0, description="frames per video for SIFT (0: off)")
+    feature_max_side_px: int = Field(1024, ge=64, description="those frames downscaled to this")
+    feature_shading_px: float = Field(
+        8.0, ge=0, description="SIFT on the luminance over its local mean at this Gaussian "
+        "sigma: the print without the shading (0: off)"
+    )
+    feature_ratio: float = Field(
+        0.7, gt=0, le=1, description="ratio test against the nearest descriptor elsewhere"
+    )
+    feature_separation_m: float = Field(
+        0.01, gt=0, description="descriptors this far apart on a mesh are different places"
+    )
+    feature_tol_m: float = Field(
+        0.005, gt=0, description="a fit supports a match that it maps within this (and a "
+        "place is a cell of this size)"
+    )
+    feature_min_places: int = Field(
+        6, ge=1, description="fewer supported places than this: the matches do not decide"
+    )
     seed: int = 0
 
     @field_validator("points")

@@ -54,12 +54,17 @@ def load_side(inputs: dict[str, Path], video: str, p: RegisterParams) -> VideoSi
     intrinsics = [cams.intrinsics_of(i) for i in range(len(names))]
     views = ViewSet.build(intrinsics, cams.cam_from_world, [masks[n] for n in names], p.n_views,
                           p.render_max_side_px)  # fmt: skip
-    photo = None
-    if p.photo_max_side_px > 0:
+    photo = feats = None
+    if p.photo_max_side_px > 0 or p.feature_views > 0:
         images = [read_grey(Path(inputs["frames"]) / video / "images" / n) for n in names]
-        photo = ViewSet.build(intrinsics, cams.cam_from_world, [masks[n] for n in names],
-                              p.n_views, p.photo_max_side_px, images=images)  # fmt: skip
-    return VideoSide(video, PartialMesh(verts, faces, colors), views, photo)
+        usable = [masks[n] for n in names]
+        if p.photo_max_side_px > 0:
+            photo = ViewSet.build(intrinsics, cams.cam_from_world, usable, p.n_views,
+                                  p.photo_max_side_px, images=images)  # fmt: skip
+        if p.feature_views > 0:
+            feats = ViewSet.build(intrinsics, cams.cam_from_world, usable, p.feature_views,
+                                  p.feature_max_side_px, images=images)  # fmt: skip
+    return VideoSide(video, PartialMesh(verts, faces, colors), views, photo, feats)
 
 
 def read_grey(path: Path) -> np.ndarray:
@@ -93,7 +98,8 @@ def entry(result: PairResult, sigma: float, p: RegisterParams) -> dict:
         "method": result.method, "hypothesis": best.label,
         "iou_mean": best.iou_mean, "iou_min": best.iou_min,
         "iou_ref_in_video": best.iou_ref_in_video, "iou_video_in_ref": best.iou_video_in_ref,
-        "color_corr": best.color_corr, "fitness": best.fitness,
+        "color_corr": best.color_corr, "photo_corr": best.photo_corr,
+        "feature_places": best.feature_places, "fitness": best.fitness,
         "inlier_rmse_m": best.inlier_rmse_m, "scale_ratio": result.scale_ratio,
         "scale_ratio_sigma": sigma, "scale_check_sigma": check, "points_rms_m": result.points_rms_m,
         "warnings": warnings, "wall_s": round(result.wall_s, 2),
@@ -128,7 +134,8 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
         videos[vid] = entry(result, combined_rel_sigma(scales[ref], scales[vid]), p)
         e = videos[vid]
         print(f"register[{vid}]: {e['method']} ({e['hypothesis']}), IoU {e['iou_mean']:.3f} "
-              f"(min {e['iou_min']:.3f}), colour {e['color_corr']}, scale ratio "
+              f"(min {e['iou_min']:.3f}), colour {e['color_corr']}, SIFT places "
+              f"{e['feature_places']}, scale ratio "
               f"{e['scale_ratio']:.5f}, {len(e['hypotheses'])} hypotheses, {e['wall_s']} s"
               + "".join(f"\n  warning: {w}" for w in e["warnings"]), file=sys.stderr)
     write_outputs(outputs, {"reference": ref, "videos": videos})

@@ -222,6 +222,10 @@ def test_register_stage(stage_inputs, truth, tmp_path):
     e = data["videos"]["flipped"]
     assert max(errors(np.array(e["ref_from_video"]), truth)) <= 2.0
     assert e["iou_mean"] > 0.9 and e["scale_ratio_sigma"] == pytest.approx(np.sqrt(2) * 3e-4)
+    # the frames' SIFT matches pick the fit: the box's print has one place per pattern
+    assert e["feature_places"] >= P.feature_min_places
+    assert all(h["feature_places"] < e["feature_places"] / 4 for h in e["hypotheses"]
+               if max(errors(np.array(h["ref_from_video"]), truth)) > 10.0)  # fmt: skip
     assert read_json(outs["metrics"])["videos"]["flipped"]["iou_mean"] == e["iou_mean"]
 
 

@@ -4,10 +4,12 @@
     pairs) -> point-to-plane ICP -> + the 180 deg turns about the principal axes (auto) -> ICP
     -> about a continuous symmetry axis (a can's), the turn told by the print (spin.py)
     -> the translation refined on the silhouettes (``silhouette_refine``)
-    -> every one scored by silhouette IoU in both videos' frames -> the best mean IoU (ties
-    within ``iou_tie``: the best colour agreement, then ICP fitness; a fit that turns the
-    object over beats one within ``photo_margin`` that does not, ``choose``) -> below
-    ``min_iou`` an error naming the video -> relative scale by scale-free ICP.
+    -> every one scored by silhouette IoU in both videos' frames, and by the places of the
+    frames' SIFT matches it maps together (features.py) -> the best mean IoU (ties within
+    ``iou_tie``: clearly more matched places, else the frames' photo-consistency, colour
+    agreement, ICP fitness; a fit that turns the object over beats one within
+    ``photo_margin`` that does not, ``choose``) -> below ``min_iou`` an error naming the
+    video -> relative scale by scale-free ICP.
 """
 
 from __future__ import annotations
@@ -29,6 +31,12 @@ from pipeline.register.align import (
     table_contact,
 )
 from pipeline.register.cloud import PartialMesh, preprocess, sample_surface
+from pipeline.register.features import (
+    FeatureCloud,
+    feature_cloud,
+    match_features,
+    supported_places,
+)
 from pipeline.register.spin import SurfacePrint, spin_axes, spin_fits
 from pipeline.register.validate import (
     Silhouettes,
@@ -49,6 +57,7 @@ class VideoSide:
     mesh: PartialMesh  # its board frame, metres
     views: ViewSet  # a few of its frames (cameras in its board frame) with masks
     photo_views: ViewSet | None = None  # a few frames with images, for photo_consistency
+    feature_views: ViewSet | None = None  # frames with full-size images, for SIFT (features.py)
 
 
 @dataclass
@@ -63,6 +72,7 @@ class Hypothesis:
     iou_min: float
     color_corr: float | None
     photo_corr: float | None = None  # the frames' luminance at common points (validate.py)
+    feature_places: int | None = None  # places whose SIFT matches the fit maps together
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -110,16 +120,46 @@ def _prints(ref: VideoSide, video: VideoSide, sils, clouds, offset_m: float):
             for c in clouds]  # fmt: skip
 
 
-def ambiguity(hyps: list[Hypothesis], iou_tie: float, margin: float) -> str | None:
-    """A warning when the best fit's print barely beats a different fit that ties with it on
-    the silhouettes (e.g. a plain can and its upside-down twin): the merge may be wrong."""
+def _tied_rivals(hyps: list[Hypothesis], iou_tie: float) -> list[Hypothesis]:
+    """The fits after the first that tie with it on the silhouettes and are another fit."""
     best = hyps[0]
-    if best.photo_corr is None:
+    return [h for h in hyps[1:] if h.iou_mean >= best.iou_mean - iou_tie
+            and not same_transform(h.ref_from_video, best.ref_from_video, 5.0, 0.005)]  # fmt: skip
+
+
+def clearly_more(a: int, b: int) -> bool:
+    """Do a places beat b by two standard deviations of a fair split of a + b votes?"""
+    return a - b >= 2.0 * np.sqrt(a + b)
+
+
+def places_rank(hyps: list[Hypothesis], min_places: int | None) -> bool:
+    """Do the SIFT matches rank the fits: does the one with most places have
+    ``min_places``? (Fewer, on a plain object, are chance.)"""
+    most = max((h.feature_places or 0) for h in hyps)
+    return bool(min_places) and most >= min_places
+
+
+def ambiguity(hyps: list[Hypothesis], iou_tie: float, margin: float,
+              min_places: int | None = None) -> str | None:  # fmt: skip
+    """A warning when nothing clearly tells the chosen fit from a different fit that ties
+    with it on the silhouettes (e.g. a plain can and its upside-down twin): the merge may
+    be wrong. Where the SIFT matches rank the fits (``places_rank``), the chosen fit must
+    have clearly more places than every rival; else its photo-consistency must beat the
+    rival's by ``margin``."""
+    best, rivals = hyps[0], _tied_rivals(hyps, iou_tie)
+    top = max(h.iou_mean for h in hyps)
+    if places_rank([h for h in hyps if h.iou_mean >= top - iou_tie], min_places):
+        for h in rivals:
+            if not clearly_more(best.feature_places or 0, h.feature_places or 0):
+                return (f"ambiguous registration: {h.label!r} ties with the chosen "
+                        f"{best.label!r} on the silhouettes (IoU {h.iou_mean:.3f} vs "
+                        f"{best.iou_mean:.3f}) and nearly on the SIFT matches "
+                        f"({h.feature_places} vs {best.feature_places} places; a print "
+                        "repeated on the object's sides?); check the merged mesh, or give "
+                        "point pairs in register.points")  # fmt: skip
         return None
-    for h in hyps[1:]:
-        if h.iou_mean < best.iou_mean - iou_tie or h.photo_corr is None:
-            continue
-        if same_transform(h.ref_from_video, best.ref_from_video, 5.0, 0.005):
+    for h in rivals:
+        if best.photo_corr is None or h.photo_corr is None:
             continue
         if best.photo_corr - h.photo_corr < margin:
             return (f"ambiguous registration: {h.label!r} ties with the chosen {best.label!r} on "
@@ -137,33 +177,53 @@ def turned_over(ref_from_video: np.ndarray) -> bool:
     return float(np.asarray(ref_from_video)[2, 2]) < 0.5
 
 
-def choose(hyps: list[Hypothesis], iou_tie: float,
-           photo_margin: float | None = None) -> list[Hypothesis]:  # fmt: skip
-    """Best first: mean IoU; within ``iou_tie`` of the best, the frames' photo-consistency
-    (else the partial meshes' colour agreement), then fitness (silhouettes cannot tell a box
-    from itself turned about an axis; its print can).
+def choose(hyps: list[Hypothesis], iou_tie: float, photo_margin: float | None = None,
+           min_places: int | None = None) -> list[Hypothesis]:  # fmt: skip
+    """Best first: mean IoU; within ``iou_tie`` of the best, the places of the SIFT
+    matches where they rank the fits (``places_rank``, with ``min_places``), then the
+    frames' photo-consistency (else the partial meshes' colour agreement), then fitness
+    (silhouettes cannot tell a box from itself turned about an axis; its print can).
+    The matches come first: shading-free, they are less fooled by a print repeated on
+    sides that one lamp lights differently in each video (the photo-consistency preferred
+    the lit-alike twin of the HOPE milk and cream cheese boxes; the places did not).
 
-    With ``photo_margin``: when the best leaves the object on the reference's face and a fit
-    that turns it over ties on the silhouettes and comes within the margin on the print,
-    the turned fit goes first. The capture turns the object over between videos, and a
-    box fits itself upside down: on the demo box the print of such twins differed by
-    noise (0.069 unturned vs 0.047 for the right, turned fit in one fresh-clone run)."""
+    With ``photo_margin``, where the matches do not rank: when the best leaves the object
+    on the reference's face and a fit that turns it over ties on the silhouettes and comes
+    within the margin on the print, the turned fit goes first. The capture turns the
+    object over between videos, and a box fits itself upside down: on the demo box the
+    print of such twins differed by noise (0.069 unturned vs 0.047 for the right, turned
+    fit in one fresh-clone run)."""
     top = max(h.iou_mean for h in hyps)
+    tied = [h for h in hyps if h.iou_mean >= top - iou_tie]
+    by_places = places_rank(tied, min_places)
 
     def key(h: Hypothesis):
         photo = -2.0 if h.photo_corr is None else h.photo_corr
         color = -2.0 if h.color_corr is None else h.color_corr
-        return (h.iou_mean >= top - iou_tie, photo, color, h.fitness, h.iou_mean)
+        votes = (h.feature_places or 0) if by_places else 0
+        return (h.iou_mean >= top - iou_tie, votes, photo, color, h.fitness, h.iou_mean)
 
     ranked = sorted(hyps, key=key, reverse=True)
     best = ranked[0]
-    if photo_margin is None or best.photo_corr is None or turned_over(best.ref_from_video):
+    if (by_places or photo_margin is None or best.photo_corr is None
+            or turned_over(best.ref_from_video)):  # fmt: skip
         return ranked
     for i, h in enumerate(ranked[1:], 1):
         if (key(h)[0] and h.photo_corr is not None and turned_over(h.ref_from_video)
                 and best.photo_corr - h.photo_corr < photo_margin):  # fmt: skip
             return [h, *ranked[:i], *ranked[i + 1 :]]
     return ranked
+
+
+def _features(ref: VideoSide, video: VideoSide, sil_ref: Silhouettes, sil_vid: Silhouettes,
+              p) -> tuple[FeatureCloud, FeatureCloud, np.ndarray] | None:  # fmt: skip
+    """Both videos' SIFT keypoints on their partial meshes and their matches (None where a
+    side has no frames for it)."""
+    if ref.feature_views is None or video.feature_views is None:
+        return None
+    a = feature_cloud(sil_ref, ref.feature_views, p.feature_shading_px)
+    b = feature_cloud(sil_vid, video.feature_views, p.feature_shading_px)
+    return a, b, match_features(a, b, p.feature_ratio, p.feature_separation_m)
 
 
 def register_pair(
@@ -217,6 +277,7 @@ def register_pair(
             video_axes = spin_axes(vid_fine, fine_voxel, p.seed)
             refined = spin_fits(refined, axes, video_axes, *prints, p.spin_step_deg,
                                 fine_voxel)  # fmt: skip
+    feats = _features(ref, video, sil_ref, sil_vid, p)
     vid_pts, ref_pts = np.asarray(vid_fine.points), np.asarray(ref_fine.points)
     vid_rgb = np.asarray(vid_fine.colors) if vid_fine.has_colors() else None
     ref_rgb = np.asarray(ref_fine.colors) if ref_fine.has_colors() else None
@@ -236,11 +297,13 @@ def register_pair(
         if ref.photo_views is not None and video.photo_views is not None and ref_n is not None:
             photo = photo_consistency(sil_ref, ref_pts, ref_n, ref.photo_views,
                                       video.photo_views, t, 0.5 * fine_voxel)  # fmt: skip
+        places = None if feats is None else supported_places(*feats, t, p.feature_tol_m)
         hyps.append(Hypothesis(label, t, fitness, rmse, float(a.mean()), float(b.mean()),
-                               float(both.mean()), float(both.min()), corr, photo))  # fmt: skip
-    hyps = choose(hyps, p.iou_tie, p.photo_margin)
+                               float(both.mean()), float(both.min()), corr, photo,
+                               places))  # fmt: skip
+    hyps = choose(hyps, p.iou_tie, p.photo_margin, p.feature_min_places)
     best = hyps[0]
-    warn = ambiguity(hyps, p.iou_tie, p.photo_margin)
+    warn = ambiguity(hyps, p.iou_tie, p.photo_margin, p.feature_min_places)
     if best.iou_mean < p.min_iou:
         how = "the picked points" if points else f"{len(hyps)} hypotheses"
         raise ReconstructionError(
