@@ -446,8 +446,8 @@ class RegisterParams(Section):
         0.01, gt=0, description="descriptors this far apart on a mesh are different places"
     )
     feature_tol_m: float = Field(
-        0.005, gt=0, description="a fit supports a match that it maps within this (and a "
-        "place is a cell of this size)"
+        0.005, gt=0, description="a fit supports a match that it maps within this (and "
+        "places are this far apart)"
     )
     feature_min_places: int = Field(
         6, ge=1, description="fewer supported places than this: the matches do not decide"

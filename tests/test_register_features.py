@@ -17,6 +17,7 @@ from pipeline.params import BoardParams, RegisterParams, SynthParams
 from pipeline.register import Hypothesis, PartialMesh, ViewSet
 from pipeline.register.features import (
     FeatureCloud,
+    distinct_nearest,
     feature_cloud,
     match_features,
     supported_places,
@@ -112,6 +113,23 @@ def test_a_print_seen_in_two_places_matches_neither():
     vid_one = _cloud(vp[[*range(11), *range(12, 23)]], vd[[*range(11), *range(12, 23)]])
     pairs_one = match_features(ref, vid_one, P.feature_ratio, P.feature_separation_m)
     assert {int(i) % 11 for i in pairs_one[:, 0]} == set(range(11))
+
+
+def test_distinct_nearest_agrees_with_the_obvious_loop():
+    """The chunked matrices against one query at a time, on clouds with places seen several
+    times (points 2 mm apart) and a separation that splits some and joins others."""
+    rng = np.random.default_rng(1)
+    centres = rng.uniform(0.2, 0.4, (60, 3))
+    base = _cloud(np.repeat(centres, 3, 0) + rng.normal(0, 0.002, (180, 3)),
+                  np.repeat(rng.random((60, 128)), 3, 0) + rng.normal(0, 0.05, (180, 128)))
+    query = _cloud(np.zeros((50, 3)), rng.random((50, 128))).descriptors
+    best, ratio = distinct_nearest(query, base, 0.005, chunk=7)
+    for i, q in enumerate(query):
+        dist = np.linalg.norm(base.descriptors - q, axis=1)
+        j = int(dist.argmin())
+        elsewhere = np.linalg.norm(base.points - base.points[j], axis=1) >= 0.005
+        assert best[i] == j
+        assert ratio[i] == pytest.approx(dist[j] / dist[elsewhere].min(), rel=1e-4)
 
 
 def _turned(deg: float) -> np.ndarray:

@@ -82,7 +82,7 @@ def feature_cloud(sil: Silhouettes, views: ViewSet, shading_px: float = 8.0,
     sift = cv2.SIFT_create(nfeatures=max_per_view)
     kernel = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
     pts, descs = [], []
-    for img, k, cfw, mask in zip(views.images or [], views.intrinsics, views.cam_from_world,
+    for img, k, cfw, mask in zip(views.images, views.intrinsics, views.cam_from_world,
                                  views.masks, strict=True):  # fmt: skip
         inside = cv2.erode(np.asarray(mask, np.uint8) * 255, kernel)
         grey = shading_free(np.asarray(img, np.float32), shading_px)
@@ -98,24 +98,29 @@ def feature_cloud(sil: Silhouettes, views: ViewSet, shading_px: float = 8.0,
     return FeatureCloud(np.concatenate(pts), np.concatenate(descs))
 
 
-def _distinct_nearest(query: np.ndarray, base: FeatureCloud,
-                      separation_m: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def distinct_nearest(query: np.ndarray, base: FeatureCloud, separation_m: float,
+                     chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """For each query descriptor [Q, 128]: the nearest of ``base`` and the ratio of its
     distance to that of the nearest one whose point lies ``separation_m`` or more away
-    from it (the same place seen in several frames is one place, not a rival)."""
-    d2 = (query**2).sum(1)[:, None] + (base.descriptors**2).sum(1)[None] \
-        - 2.0 * query @ base.descriptors.T  # [Q, B] float32  # fmt: skip
-    best = d2.argmin(1)  # [Q]
-    rows = np.arange(len(query))
-    out = np.empty(len(query), np.float32)
-    for s in range(0, len(query), 1024):  # [1024, B] masks at a time
-        q = slice(s, s + 1024)
-        near = np.linalg.norm(base.points[None] - base.points[best[q], None], axis=2) \
-            < separation_m  # fmt: skip
-        out[q] = np.where(near, np.inf, d2[q]).min(1)
-    d1 = np.sqrt(np.maximum(d2[rows, best], 0.0))
-    ratio = d1 / np.maximum(np.sqrt(np.maximum(out, 0.0)), 1e-12)
-    return best, np.where(np.isfinite(out), ratio, 0.0)
+    from it (the same place seen in several frames is one place, not a rival); ratio 0
+    where no descriptor lies elsewhere. ``chunk`` queries at a time: [chunk, B] float32
+    matrices, not [Q, B] ones (16 frames of 1500 keypoints would take 2.3 GB)."""
+    q = np.asarray(query, np.float32)
+    d, pts = base.descriptors, np.asarray(base.points, np.float32)
+    d_sq, p_sq = (d**2).sum(1), (pts**2).sum(1)
+    best = np.empty(len(q), np.int64)
+    ratio = np.empty(len(q), np.float32)
+    for s in range(0, len(q), chunk):
+        qc = q[s : s + chunk]
+        d2 = (qc**2).sum(1)[:, None] + d_sq[None] - 2.0 * qc @ d.T  # [c, B]
+        nearest = d2.argmin(1)
+        at = pts[nearest]  # [c, 3]
+        g2 = (at**2).sum(1)[:, None] + p_sq[None] - 2.0 * at @ pts.T  # [c, B] squared metres
+        rival = np.where(g2 < separation_m**2, np.inf, d2).min(1)
+        d1 = np.sqrt(np.maximum(d2[np.arange(len(qc)), nearest], 0.0))
+        r = d1 / np.maximum(np.sqrt(np.maximum(rival, 0.0)), 1e-12)
+        best[s : s + chunk], ratio[s : s + chunk] = nearest, np.where(np.isfinite(rival), r, 0.0)
+    return best, ratio
 
 
 def match_features(ref: FeatureCloud, video: FeatureCloud, ratio: float = 0.8,
@@ -124,8 +129,8 @@ def match_features(ref: FeatureCloud, video: FeatureCloud, ratio: float = 0.8,
     against the nearest descriptor elsewhere on the object, both ways."""
     if len(ref) < 2 or len(video) < 2:
         return np.zeros((0, 2), int)
-    to_vid, r_ab = _distinct_nearest(ref.descriptors, video, separation_m)
-    to_ref, r_ba = _distinct_nearest(video.descriptors, ref, separation_m)
+    to_vid, r_ab = distinct_nearest(ref.descriptors, video, separation_m)
+    to_ref, r_ba = distinct_nearest(video.descriptors, ref, separation_m)
     a = np.arange(len(ref))
     ok = (to_ref[to_vid] == a) & (r_ab < ratio) & (r_ba[to_vid] < ratio)
     return np.stack([a[ok], to_vid[ok]], 1)

@@ -6,9 +6,10 @@
     -> the translation refined on the silhouettes (``silhouette_refine``)
     -> every one scored by silhouette IoU in both videos' frames, and by the places of the
     frames' SIFT matches it maps together (features.py) -> the best mean IoU (ties within
-    ``iou_tie``: clearly more matched places, else the frames' photo-consistency, colour
-    agreement, ICP fitness; a fit that turns the object over beats one within
-    ``photo_margin`` that does not, ``choose``) -> below ``min_iou`` an error naming the
+    ``iou_tie``: the most matched places where one has ``feature_min_places``, then the
+    frames' photo-consistency, colour agreement, ICP fitness; without enough places, a fit
+    that turns the object over beats one within ``photo_margin`` that does not,
+    ``choose``; a near tie warns, ``ambiguity``) -> below ``min_iou`` an error naming the
     video -> relative scale by scale-free ICP.
 """
 
