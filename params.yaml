@@ -203,7 +203,7 @@ register:
   render_max_side_px: 160      # those frames downscaled to this
   photo_max_side_px: 320       # the frames' photo-consistency decides symmetric fits (0: off)
   silhouette_refine: true      # shift each fit to the best silhouette IoU after ICP
-  feature_views: 16            # frames per video whose SIFT matches decide tied fits (0: off)
+  feature_views: 24            # frames per video whose SIFT matches decide tied fits (0: off)
   feature_ratio: 0.7           # ratio test against the nearest descriptor elsewhere on the object
   feature_min_places: 6        # fewer matched places than this decide nothing
   seed: 0

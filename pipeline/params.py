@@ -433,7 +433,7 @@ class RegisterParams(Section):
     # SIFT keypoints of the frames, lifted onto each partial mesh and matched across the
     # videos (pipeline/register/features.py): they decide between fits tied on the
     # silhouettes when one has clearly more matched places than every other
-    feature_views: int = Field(16, ge=0, description="frames per video for SIFT (0: off)")
+    feature_views: int = Field(24, ge=0, description="frames per video for SIFT (0: off)")
     feature_max_side_px: int = Field(1024, ge=64, description="those frames downscaled to this")
     feature_shading_px: float = Field(
         8.0, ge=0, description="SIFT on the luminance over its local mean at this Gaussian "
