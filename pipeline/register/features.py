@@ -35,6 +35,10 @@ class FeatureCloud:
     def __len__(self) -> int:
         return len(self.points)
 
+    @classmethod
+    def empty(cls) -> FeatureCloud:
+        return cls(np.zeros((0, 3)), np.zeros((0, 128), np.float32))
+
 
 def root_sift(desc: np.ndarray) -> np.ndarray:
     """Hellinger-normalised SIFT (Arandjelovic & Zisserman 2012): L2 then compares better."""
@@ -78,7 +82,7 @@ def feature_cloud(sil: Silhouettes, views: ViewSet, shading_px: float = 8.0,
     ``shading_px``), inside each mask eroded by ``erode_px`` (a keypoint on the outline
     sees the backdrop), lifted onto the mesh of ``sil`` (in the views' world)."""
     if not views.images:
-        return FeatureCloud(np.zeros((0, 3)), np.zeros((0, 128), np.float32))
+        return FeatureCloud.empty()
     sift = cv2.SIFT_create(nfeatures=max_per_view)
     kernel = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
     pts, descs = [], []
@@ -94,7 +98,7 @@ def feature_cloud(sil: Silhouettes, views: ViewSet, shading_px: float = 8.0,
         pts.append(p)
         descs.append(root_sift(desc[hit]))
     if not pts:
-        return FeatureCloud(np.zeros((0, 3)), np.zeros((0, 128), np.float32))
+        return FeatureCloud.empty()
     return FeatureCloud(np.concatenate(pts), np.concatenate(descs))
 
 
