@@ -228,6 +228,8 @@ class FieldParams(Section):
     pose_refine_min_info: float | None = Field(None, ge=0, le=1, description="directions of "
                                                "a correction the shape hardly constrains "
                                                "are damped below this (0: off)")  # fmt: skip
+    pose_refine_hold_height: bool | None = Field(None, description="leave each video's "
+                                                 "height as registered")  # fmt: skip
     # execution
     compile: bool | None = Field(None, description="torch.compile the field (never required)")
     autocast: Literal["off", "bf16", "fp16"] | None = Field(None, description="CUDA only")
@@ -451,6 +453,13 @@ class RegisterParams(Section):
     )
     feature_min_places: int = Field(
         6, ge=1, description="fewer supported places than this: the matches do not decide"
+    )
+    feature_refine: Literal["shift", "full", "off"] = Field(
+        "shift", description="shift the chosen fit to where its matches' rays meet (rays.py); "
+        "full: turn it too"
+    )
+    feature_refine_max_px: float = Field(
+        1.0, gt=0, description="keep that move only if the rays then meet within this median"
     )
     seed: int = 0
 

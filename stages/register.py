@@ -102,9 +102,17 @@ def entry(result: PairResult, sigma: float, p: RegisterParams) -> dict:
         "feature_places": best.feature_places, "fitness": best.fitness,
         "inlier_rmse_m": best.inlier_rmse_m, "scale_ratio": result.scale_ratio,
         "scale_ratio_sigma": sigma, "scale_check_sigma": check, "points_rms_m": result.points_rms_m,
-        "warnings": warnings, "wall_s": round(result.wall_s, 2),
+        "warnings": warnings, "wall_s": round(result.wall_s, 2), "ray_fit": result.ray_fit,
         "hypotheses": [h.to_dict() for h in result.hypotheses],
     }  # fmt: skip
+
+
+def _ray_note(fit: dict | None) -> str:
+    if not fit:
+        return ""
+    how = "moved" if fit["kept"] else "not kept: would move"
+    return (f", rays of {fit['n_pairs']} matches {fit['median_px_before']} -> "
+            f"{fit['median_px']} px ({how} {fit['moved_deg']} deg, {fit['moved_mm']} mm)")
 
 
 def reference_entry() -> dict:
@@ -135,7 +143,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
         e = videos[vid]
         print(f"register[{vid}]: {e['method']} ({e['hypothesis']}), IoU {e['iou_mean']:.3f} "
               f"(min {e['iou_min']:.3f}), colour {e['color_corr']}, SIFT places "
-              f"{e['feature_places']}, scale ratio "
+              f"{e['feature_places']}{_ray_note(e['ray_fit'])}, scale ratio "
               f"{e['scale_ratio']:.5f}, {len(e['hypotheses'])} hypotheses, {e['wall_s']} s"
               + "".join(f"\n  warning: {w}" for w in e["warnings"]), file=sys.stderr)
     write_outputs(outputs, {"reference": ref, "videos": videos})

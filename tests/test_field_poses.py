@@ -153,6 +153,21 @@ def test_a_box_keeps_every_direction_at_any_unit_scale(scale):
     assert torch.equal(off.observable_step(step), step)
 
 
+def test_the_height_is_held_and_the_rest_moves():
+    x, normal = box_surface(20000, np.array([0.35, 0.25, 0.55]), [0.02, 0.0, -0.03])
+    for hold in (True, False):
+        poses = observed(x, normal)
+        poses.hold_height = hold
+        before = poses.delta.detach().clone()
+        step = torch.tensor(np.random.default_rng(6).normal(size=(1, 6)) * 0.01).float()
+        with torch.no_grad():
+            poses.delta.add_(step)
+        poses.keep_observable(before)
+        moved = (poses.delta - before)[0]
+        assert (float(moved[5]) == 0.0) == hold
+        torch.testing.assert_close(moved[:5], step[0, :5], atol=1e-7, rtol=1e-5)
+
+
 def test_nothing_observed_leaves_the_step():
     poses = VideoPoses(3, 0.05)
     step = torch.randn(2, 6)
@@ -266,7 +281,9 @@ def test_refinement_recovers_a_known_registration_error():
     unit_from_world = make_transform(np.eye(3) * s, -s * BOX_CENTER)
     # the quick preset has refinement off (too soft a surface on exact cameras); its
     # settings with refinement on recover an error this large all the same
-    params = FieldParams(preset="quick", steps=600, pose_refine_lr=5e-4, pose_refine_from_step=100)
+    # the error has a height too: the registration's (rays) is trusted by default, not here
+    params = FieldParams(preset="quick", steps=600, pose_refine_lr=5e-4, pose_refine_from_step=100,
+                         pose_refine_hold_height=False)  # fmt: skip
     result = train_field(views, unit_from_world, params, progress=False)
     left = result.video_corrections["b"] @ np.linalg.inv(error)  # identity if recovered
     corners = BOX_CENTER + BOX_HALF * np.array(np.meshgrid(*[[-1, 1]] * 3)).reshape(3, -1).T

@@ -227,6 +227,10 @@ def test_register_stage(stage_inputs, truth, tmp_path):
     assert all(h["feature_places"] < e["feature_places"] / 4 for h in e["hypotheses"]
                if max(errors(np.array(h["ref_from_video"]), truth)) > 10.0)  # fmt: skip
     assert read_json(outs["metrics"])["videos"]["flipped"]["iou_mean"] == e["iou_mean"]
+    # the matches' rays (exact cameras here) shift the fit, and it is recorded
+    fit = e["ray_fit"]
+    assert fit["kept"] and fit["n_pairs"] >= 12 and fit["median_px"] < 0.5
+    assert e["hypothesis"].endswith("+ rays")
 
 
 def test_what_lies_under_the_viewing_videos_table_is_hidden(gt, sides, truth):

@@ -11,7 +11,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.geometry import make_transform, rotation_from_axis_angle, transform_points
+from pipeline.geometry import (
+    make_transform,
+    rotation_angle_deg,
+    rotation_from_axis_angle,
+    transform_points,
+)
 from pipeline.io.capture import load_object
 from pipeline.params import BoardParams, RegisterParams, SynthParams
 from pipeline.register import Hypothesis, PartialMesh, ViewSet
@@ -23,6 +28,7 @@ from pipeline.register.features import (
     supported_places,
 )
 from pipeline.register.pair import ambiguity, choose
+from pipeline.register.rays import refine_by_rays
 from pipeline.register.synthetic import dense_colored
 from pipeline.register.validate import Silhouettes
 from pipeline.synth.capture import plan_capture, render_video
@@ -74,6 +80,29 @@ def test_the_truth_has_the_places_and_the_turned_twins_none(box):
     for axis in np.eye(3):
         twin = turned_about(centre, axis) @ truth
         assert supported_places(ref, vid, pairs, twin, P.feature_tol_m) <= 0.05 * right
+
+
+def test_the_rays_of_the_matches_pin_the_fit(box):
+    ref, vid, truth, centre = box
+    pairs = match_features(ref, vid, P.feature_ratio, P.feature_separation_m)
+    start = make_transform(rotation_from_axis_angle([0.2, 1.0, 0.4], np.radians(1.0)),
+                           np.zeros(3)) @ truth  # fmt: skip
+    start[:3, 3] += [0.001, 0.0, 0.0015]  # as ICP on bulging meshes leaves it
+
+    def off(t):
+        moved = t[:3, :3] @ np.linalg.inv(truth[:3, :3]) @ (centre - truth[:3, 3]) + t[:3, 3]
+        return rotation_angle_deg(t[:3, :3] @ truth[:3, :3].T), np.linalg.norm(moved - centre)
+
+    fit = refine_by_rays(ref, vid, pairs, start, P.feature_tol_m, turn=True)
+    deg, m = off(fit.ref_from_video)
+    # measured 0.06 deg and 0.03 mm; SIFT's keypoints +0.25 px off (no precise upscale)
+    # leave the shift 0.4 mm low
+    assert deg < 0.15 and m < 1e-4, (deg, m)
+    assert fit.median_px < 0.3 and fit.n_pairs > 40
+    shifted = truth.copy()
+    shifted[:3, 3] += [0.001, 0.0, 0.0015]
+    deg, m = off(refine_by_rays(ref, vid, pairs, shifted, P.feature_tol_m).ref_from_video)
+    assert deg < 1e-6 and m < 1e-4, m
 
 
 def _cloud(points, descriptors) -> FeatureCloud:

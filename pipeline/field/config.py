@@ -113,6 +113,9 @@ class FieldConfig:
     # strongest's are slowed in proportion (poses.py; 0: off). Measured in training: the
     # HOPE soup can's turn about its axis ~0.02 (10x slower; it drifted 3 deg unfiltered)
     pose_refine_min_info: float = 0.2
+    # the corrections leave each video's height (shift along the reference's up axis) as
+    # the registration set it: the masks' feet at the tables bias it (poses.py)
+    pose_refine_hold_height: bool = True
     # execution
     compile: bool = False
     autocast: Literal["off", "bf16", "fp16"] = "off"  # only ever used on CUDA

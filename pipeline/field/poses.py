@@ -27,6 +27,15 @@ eigenvalue is a share r < ``min_info`` of the largest moves r / min_info as fast
 Weakest shares measured in training: the soup's turn 0.015-0.02, the demo box's (its
 vertical turn, 0.11 on the true mesh) 0.19-0.21. With min_info 0.2 the soup's flip
 stays at 0.87 deg (registration 0.82) and the box's goes 1.26 -> 0.18 deg (was 0.12).
+
+The height of each corrected video (its shift along the reference's up axis, the unit
+frame's z) is held by default (``hold_height``). The masks lose 0.5-0.8 px along each
+video's table contact (measured on the demo box; the table cue takes the object's foot
+for table), and the field satisfies both videos' short feet by raising the flipped one:
+on three demo runs the refinement moved it 0.1-0.6 mm further up, to 1.3-1.5 mm above
+what the two videos' cameras call for, and the box's bottom face 1.1 mm into it. The
+registration's table contact and the rays of its SIFT matches (register/rays.py) pin
+that height within ~0.25 mm; the tilt, which the masks do pin, is still refined.
 """
 
 from __future__ import annotations
@@ -49,11 +58,12 @@ class VideoPoses(torch.nn.Module):
     ``info`` [V - 1, 6, 6] and ``r2`` [V - 1]: running means of each video's surface
     information J^T J and squared radius |x|^2 (``observe``), for ``keep_observable``."""
 
-    def __init__(self, n_videos: int, min_info: float = 0.0):
+    def __init__(self, n_videos: int, min_info: float = 0.0, hold_height: bool = False):
         super().__init__()
         k = max(n_videos - 1, 0)
         self.delta = torch.nn.Parameter(torch.zeros(k, 6))
         self.min_info = min_info
+        self.hold_height = hold_height
         self.register_buffer("info", torch.zeros(k, 6, 6))
         self.register_buffer("r2", torch.zeros(k))
 
@@ -152,8 +162,12 @@ class VideoPoses(torch.nn.Module):
 
     @torch.no_grad()
     def keep_observable(self, before: torch.Tensor) -> None:
-        """After an optimiser step from ``before``: keep only its observable part."""
-        self.delta.copy_(before + self.observable_step(self.delta - before))
+        """After an optimiser step from ``before``: keep only its observable part (and with
+        ``hold_height`` none of its shift along z)."""
+        step = self.observable_step(self.delta - before)
+        if self.hold_height:
+            step[:, 5] = 0.0
+        self.delta.copy_(before + step)
 
 
 def orthonormal(r: np.ndarray) -> np.ndarray:

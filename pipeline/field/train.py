@@ -129,8 +129,8 @@ class _Trainer:
     def _init_poses(self) -> None:
         self.poses, self.pose_opt = None, None
         if self.cfg.pose_refine_lr > 0 and len(self.views.video_names) > 1:
-            self.poses = VideoPoses(len(self.views.video_names),
-                                    self.cfg.pose_refine_min_info).to(self.dev)
+            self.poses = VideoPoses(len(self.views.video_names), self.cfg.pose_refine_min_info,
+                                    self.cfg.pose_refine_hold_height).to(self.dev)
             self.pose_opt = torch.optim.Adam(self.poses.parameters(), lr=self.cfg.pose_refine_lr,
                                              betas=(0.9, 0.99))  # fmt: skip
 

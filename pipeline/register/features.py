@@ -31,13 +31,18 @@ class FeatureCloud:
 
     points: np.ndarray  # [N, 3]
     descriptors: np.ndarray  # [N, 128] float32, RootSIFT (unit length)
+    # each keypoint's ray, for the fine fit by rays (rays.py): camera centre, unit direction
+    origins: np.ndarray | None = None  # [N, 3]
+    directions: np.ndarray | None = None  # [N, 3]
+    focal_px: np.ndarray | None = None  # [N] the frame's focal length at SIFT's scale
 
     def __len__(self) -> int:
         return len(self.points)
 
     @classmethod
     def empty(cls) -> FeatureCloud:
-        return cls(np.zeros((0, 3)), np.zeros((0, 128), np.float32))
+        return cls(np.zeros((0, 3)), np.zeros((0, 128), np.float32), np.zeros((0, 3)),
+                   np.zeros((0, 3)), np.zeros(0))  # fmt: skip
 
 
 def root_sift(desc: np.ndarray) -> np.ndarray:
@@ -62,14 +67,21 @@ def shading_free(luma: np.ndarray, sigma_px: float) -> np.ndarray:
     return np.clip(ratio * 96.0 + 0.5, 0, 255).astype(np.uint8)
 
 
+def keypoint_rays(uv_px: np.ndarray, intr: Intrinsics,
+                  cam_from_mesh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Origins and unit directions [N, 3] of the rays through pixels ``uv_px`` [N, 2]."""
+    xy = normalized_coords(intr, uv_px[:, 0], uv_px[:, 1])  # [N, 2], undistorted
+    mesh_from_cam = np.linalg.inv(cam_from_mesh)
+    d = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ mesh_from_cam[:3, :3].T  # [N, 3]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.repeat(mesh_from_cam[None, :3, 3], len(d), 0), d
+
+
 def lift_keypoints(sil: Silhouettes, uv_px: np.ndarray, intr: Intrinsics,
                    cam_from_mesh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Mesh points [M, 3] where the rays through pixels ``uv_px`` [N, 2] first hit the
     mesh, and which of the N hit [N] bool."""
-    xy = normalized_coords(intr, uv_px[:, 0], uv_px[:, 1])  # [N, 2], undistorted
-    mesh_from_cam = np.linalg.inv(cam_from_mesh)
-    d = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ mesh_from_cam[:3, :3].T  # [N, 3]
-    o = np.broadcast_to(mesh_from_cam[:3, 3], d.shape)
+    o, d = keypoint_rays(uv_px, intr, cam_from_mesh)
     rays = o3d.core.Tensor(np.concatenate([o, d], 1).astype(np.float32))
     t = sil.scene.cast_rays(rays)["t_hit"].numpy()
     hit = np.isfinite(t)
@@ -83,9 +95,12 @@ def feature_cloud(sil: Silhouettes, views: ViewSet, shading_px: float = 8.0,
     sees the backdrop), lifted onto the mesh of ``sil`` (in the views' world)."""
     if not views.images:
         return FeatureCloud.empty()
-    sift = cv2.SIFT_create(nfeatures=max_per_view)
+    # precise upscale: without it OpenCV's keypoints sit +0.25 px off in x and y (the doubled
+    # first octave's pixel centres), measured on Gaussian blobs; the rays (rays.py) then
+    # place the flipped video 0.4 mm low on the rendered test box
+    sift = cv2.SIFT_create(nfeatures=max_per_view, enable_precise_upscale=True)
     kernel = np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8)
-    pts, descs = [], []
+    pts, descs, origins, dirs, focal = [], [], [], [], []
     for img, k, cfw, mask in zip(views.images, views.intrinsics, views.cam_from_world,
                                  views.masks, strict=True):  # fmt: skip
         inside = cv2.erode(np.asarray(mask, np.uint8) * 255, kernel)
@@ -95,11 +110,15 @@ def feature_cloud(sil: Silhouettes, views: ViewSet, shading_px: float = 8.0,
             continue
         uv = np.array([kp.pt for kp in kps], np.float64)  # [N, 2], pixel centres at integers
         p, hit = lift_keypoints(sil, uv, k, cfw)
+        o, d = keypoint_rays(uv[hit], k, cfw)
         pts.append(p)
         descs.append(root_sift(desc[hit]))
+        origins.append(o)
+        dirs.append(d)
+        focal.append(np.full(len(o), 0.5 * (k.fx + k.fy)))
     if not pts:
         return FeatureCloud.empty()
-    return FeatureCloud(np.concatenate(pts), np.concatenate(descs))
+    return FeatureCloud(*(np.concatenate(x) for x in (pts, descs, origins, dirs, focal)))
 
 
 def distinct_nearest(query: np.ndarray, base: FeatureCloud, separation_m: float,

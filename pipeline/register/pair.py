@@ -9,14 +9,15 @@
     ``iou_tie``: the most matched places where one has ``feature_min_places``, then the
     frames' photo-consistency, colour agreement, ICP fitness; without enough places, a fit
     that turns the object over beats one within ``photo_margin`` that does not,
-    ``choose``; a near tie warns, ``ambiguity``) -> below ``min_iou`` an error naming the
+    ``choose``; a near tie warns, ``ambiguity``) -> the chosen fit made to meet the rays of
+    its SIFT matches (``feature_refine``, rays.py) -> below ``min_iou`` an error naming the
     video -> relative scale by scale-free ICP.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -38,6 +39,7 @@ from pipeline.register.features import (
     match_features,
     supported_places,
 )
+from pipeline.register.rays import RayFit, refine_by_rays
 from pipeline.register.spin import SurfacePrint, spin_axes, spin_fits
 from pipeline.register.validate import (
     Silhouettes,
@@ -91,6 +93,7 @@ class PairResult:
     points_rms_m: float | None = None  # manual: residual of the picked pairs
     wall_s: float = 0.0
     warnings: list[str] = field(default_factory=list)
+    ray_fit: dict | None = None  # the fine fit by the matches' rays, and whether it was kept
 
 
 def _clouds(side: VideoSide, p, voxel_m: float):
@@ -303,8 +306,11 @@ def register_pair(
                                float(both.mean()), float(both.min()), corr, photo,
                                places))  # fmt: skip
     hyps = choose(hyps, p.iou_tie, p.photo_margin, p.feature_min_places)
-    best = hyps[0]
     warn = ambiguity(hyps, p.iou_tie, p.photo_margin, p.feature_min_places)
+    ray_fit = None
+    if feats is not None and p.feature_refine != "off" and not points:
+        hyps[0], ray_fit = _by_rays(hyps[0], feats, p, sil_ref, sil_vid, ref.views, video.views)
+    best = hyps[0]
     if best.iou_mean < p.min_iou:
         how = "the picked points" if points else f"{len(hyps)} hypotheses"
         raise ReconstructionError(
@@ -317,4 +323,30 @@ def register_pair(
         )
     scale = scale_icp(vid_fine, ref_fine, best.ref_from_video, dists[-1], p.icp_max_iterations)
     return PairResult(video.name, "manual" if points else "auto", best, hyps, scale, points_rms,
-                      time.perf_counter() - t0, [warn] if warn else [])  # fmt: skip
+                      time.perf_counter() - t0, [warn] if warn else [], ray_fit)  # fmt: skip
+
+
+def _by_rays(best: Hypothesis, feats, p, sil_ref: Silhouettes, sil_vid: Silhouettes,
+             ref_views: ViewSet, video_views: ViewSet) -> tuple[Hypothesis, dict | None]:
+    """The chosen fit shifted (``feature_refine: full``: and turned) to where its matches'
+    rays meet, if they are enough and the move is a fine one (``feature_refine_max_px``,
+    ``feature_tol_m``, 2 deg); its scores redone."""
+    if (best.feature_places or 0) < p.feature_min_places:
+        return best, None
+    fit: RayFit | None = refine_by_rays(*feats, best.ref_from_video, p.feature_tol_m,
+                                        turn=p.feature_refine == "full")  # fmt: skip
+    if fit is None:
+        return best, None
+    kept = (fit.median_px <= p.feature_refine_max_px and fit.moved_m <= p.feature_tol_m
+            and fit.moved_deg <= 2.0)  # fmt: skip
+    record = {**fit.to_dict(), "kept": kept}
+    if not kept:
+        return best, record
+    t = fit.ref_from_video
+    a = silhouette_ious(sil_ref, video_views, np.linalg.inv(t))
+    b = silhouette_ious(sil_vid, ref_views, t)
+    both = np.concatenate([a, b])
+    return replace(best, label=f"{best.label} + rays", ref_from_video=t,
+                   iou_ref_in_video=float(a.mean()), iou_video_in_ref=float(b.mean()),
+                   iou_mean=float(both.mean()), iou_min=float(both.min()),
+                   feature_places=supported_places(*feats, t, p.feature_tol_m)), record
