@@ -25,10 +25,11 @@ def _box_points(rng, n: int) -> np.ndarray:
     return p + [0.0, 0.0, 0.055]
 
 
-def _cameras(rng, n: int) -> np.ndarray:
-    """Camera centres [n, 3] on a ring 0.45 m out, 20-50 deg above the box's middle."""
-    az = rng.uniform(0, 2 * np.pi, n)
-    el = np.radians(rng.uniform(20, 50, n))
+def _cameras(rng, n: int, spread_deg: float = 360.0, el_deg=(20, 50)) -> np.ndarray:
+    """Camera centres [n, 3] on a ring 0.45 m out, ``el_deg`` above the box's middle
+    (``spread_deg`` of it, about +x)."""
+    az = np.radians(rng.uniform(-spread_deg / 2, spread_deg / 2, n))
+    el = np.radians(rng.uniform(*el_deg, n))
     return 0.45 * np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
 
 
@@ -45,12 +46,19 @@ def _seen(points, centres, rng, noise_px, lift_bias_m=0.0) -> FeatureCloud:
                         np.full(len(points), FOCAL_PX))  # fmt: skip
 
 
-def _scene(rng, n=300, noise_px=0.3, lift_bias_m=0.0005, outliers=0):
+def _scene(rng, n=300, noise_px=0.3, lift_bias_m=0.0005, outliers=0, spread_deg=360.0,
+           el_deg=(20, 50), below=True):
     truth = make_transform(rotation_from_axis_angle([1, 0.2, 0], np.pi), [0.01, -0.02, 0.11])
     pts_ref = _box_points(rng, n)
     pts_vid = (pts_ref - truth[:3, 3]) @ truth[:3, :3]  # the same points in the video's frame
-    ref = _seen(pts_ref, _cameras(rng, 20) + [0, 0, 0.055], rng, noise_px, lift_bias_m)
-    vid = _seen(pts_vid, _cameras(rng, 20) + [0, 0, 0.055], rng, noise_px, lift_bias_m)
+    cams_ref = _cameras(rng, 20, spread_deg, el_deg) + [0, 0, 0.055]
+    # the video's cameras, below the object in the reference's frame (it was flipped),
+    # given in the video's frame
+    side = [1, 1, -1] if below else [1, 1, 1]
+    cams_vid = (_cameras(rng, 20, spread_deg, el_deg) * side + [0, 0, 0.055] - truth[:3, 3]) \
+        @ truth[:3, :3]
+    ref = _seen(pts_ref, cams_ref, rng, noise_px, lift_bias_m)
+    vid = _seen(pts_vid, cams_vid, rng, noise_px, lift_bias_m)
     pairs = np.stack([np.arange(n), np.arange(n)], 1)
     if outliers:  # wrong matches: pairs of nearby but different points
         pairs[:outliers, 1] = np.roll(pairs[:outliers, 1], 1)
@@ -111,8 +119,27 @@ def test_the_shift_alone_keeps_the_turn():
     fit = refine_by_rays(ref, vid, pairs, start, tol_m=0.01)
     np.testing.assert_allclose(fit.ref_from_video[:3, :3], start[:3, :3], atol=1e-12)
     deg, m = _off(fit.ref_from_video, truth, np.array([0.0, 0.0, 0.055]))
-    assert m < 1e-4, m  # measured 0.055 mm, from 1.8 mm
+    assert m < 2.5e-4, m  # measured 0.14 mm, from 1.8 mm
     assert abs(fit.moved_m - 0.0018) < 1e-4 and fit.moved_deg < 1e-6
+
+
+def test_a_direction_the_rays_do_not_pin_is_left_alone():
+    """All cameras of both videos within a few degrees of one direction (+x, 30 deg up):
+    the pairs' rays are nearly parallel, their depth is not pinned; across it they are.
+    The shift moves only across (the HOPE cream cheese: 0.42 mm standard error on one
+    direction, and a 2.9 mm wrong shift along it before this)."""
+    rng = np.random.default_rng(5)
+    ref, vid, pairs, truth = _scene(rng, n=60, spread_deg=4.0, el_deg=(28, 32), below=False)
+    view = np.array([np.cos(np.radians(30)), 0.0, np.sin(np.radians(30))])  # the depth
+    start = truth.copy()
+    start[:3, 3] += 0.003 * view + [0.0, 0.001, 0.0]
+    fit = refine_by_rays(ref, vid, pairs, start, tol_m=0.01)
+    assert max(fit.std_m) > 2.5e-4 > min(fit.std_m)
+    left = fit.ref_from_video[:3, 3] - truth[:3, 3]
+    assert abs(left @ view - 0.003) < 3e-4, left  # the depth is left where it was
+    assert np.linalg.norm(left - (left @ view) * view) < 2e-4, left  # across it: fixed
+    full = refine_by_rays(ref, vid, pairs, start, tol_m=0.01, max_std_m=1.0)
+    assert np.linalg.norm(full.ref_from_video[:3, 3] - fit.ref_from_video[:3, 3]) > 5e-4
 
 
 def test_too_few_supported_pairs_fit_nothing():

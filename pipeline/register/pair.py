@@ -52,6 +52,7 @@ from pipeline.register.validate import (
 )
 
 REFINE_MARGIN = 0.15  # silhouette refinement moves IoU by a few hundredths, not by this
+RAYS_IOU_DROP = 0.02  # a shift by the rays that loses more silhouette IoU is not kept
 
 
 @dataclass
@@ -337,15 +338,16 @@ def _by_rays(best: Hypothesis, feats, p, sil_ref: Silhouettes, sil_vid: Silhouet
                                         turn=p.feature_refine == "full")  # fmt: skip
     if fit is None:
         return best, None
-    kept = (fit.median_px <= p.feature_refine_max_px and fit.moved_m <= p.feature_tol_m
-            and fit.moved_deg <= 2.0)  # fmt: skip
-    record = {**fit.to_dict(), "kept": kept}
-    if not kept:
-        return best, record
     t = fit.ref_from_video
     a = silhouette_ious(sil_ref, video_views, np.linalg.inv(t))
     b = silhouette_ious(sil_vid, ref_views, t)
     both = np.concatenate([a, b])
+    # the masks' feet bias the silhouettes by ~0.002 (demo box), a wrong shift by far more
+    kept = bool(fit.median_px <= p.feature_refine_max_px and fit.moved_m <= p.feature_tol_m
+                and fit.moved_deg <= 2.0 and both.mean() >= best.iou_mean - RAYS_IOU_DROP)
+    record = {**fit.to_dict(), "iou_mean": round(float(both.mean()), 4), "kept": kept}
+    if not kept:
+        return best, record
     return replace(best, label=f"{best.label} + rays", ref_from_video=t,
                    iou_ref_in_video=float(a.mean()), iou_video_in_ref=float(b.mean()),
                    iou_mean=float(both.mean()), iou_min=float(both.min()),

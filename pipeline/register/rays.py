@@ -18,8 +18,14 @@ The shift alone is the default (``register.feature_refine: shift``). Each pair p
 direction only (across its epipolar plane), and the turn came out 0.4-1.0 deg off on the
 Fuze bottle and the HOPE soup, 5-6 times its own standard error, where the shapes had it
 within 0.2-0.46 deg: the videos' cameras carry small systematic errors that a turn absorbs.
-The shift with the shape's turn moved the object's points closer to the truth on all five
-kept projects (rms 1.04 -> 0.53 mm on average), the full fit on four of them.
+The shift with the shape's turn moved the object's points closer to the truth on all nine
+kept projects with matches (rms 0.90 -> 0.52 mm on average), the full fit on four of five.
+
+Only the directions the rays pin move: those whose standard error (from the residuals'
+Jacobian and RMS, ``pinned_directions``) is at most ``max_std_m``. The HOPE cream cheese
+is seen almost face-on on its two large sides, its rays pinned one direction to 0.42 mm
+only, and the fit shifted 2.9 mm along it (silhouette IoU 0.95 -> 0.87, a registration
+error); with the cut it shifts 0.58 mm and the points come 1.01 -> 0.60 mm rms closer.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 from pipeline.geometry import rotation_angle_deg, rotation_from_axis_angle
 from pipeline.register.features import FeatureCloud
@@ -41,11 +48,14 @@ class RayFit:
     median_px: float  # at this one
     moved_deg: float  # from the given fit
     moved_m: float  # the matches' centroid moved by
+    std_m: list[float] | None = None  # standard errors of its directions (pinned_directions)
 
     def to_dict(self) -> dict:
         return {"n_pairs": self.n_pairs, "median_px_before": round(self.median_px_before, 3),
                 "median_px": round(self.median_px, 3), "moved_deg": round(self.moved_deg, 4),
-                "moved_mm": round(self.moved_m * 1e3, 3)}  # fmt: skip
+                "moved_mm": round(self.moved_m * 1e3, 3),
+                "std_mm": None if self.std_m is None else [round(v * 1e3, 4)
+                                                           for v in self.std_m]}  # fmt: skip
 
 
 def midpoints(oa: np.ndarray, da: np.ndarray, ob: np.ndarray, db: np.ndarray) -> np.ndarray:
@@ -91,8 +101,8 @@ def _rays(cloud: FeatureCloud, idx: np.ndarray) -> tuple:
 
 def refine_by_rays(
     ref: FeatureCloud, video: FeatureCloud, pairs: np.ndarray, ref_from_video: np.ndarray,
-    tol_m: float, turn: bool = False, huber_px: float = 1.0, outlier_px: float = 3.0,
-    min_pairs: int = 12,
+    tol_m: float, turn: bool = False, max_std_m: float = 2.5e-4, huber_px: float = 1.0,
+    outlier_px: float = 3.0, min_pairs: int = 12,
 ) -> RayFit | None:
     """The shift (``turn``: and rotation) of ``ref_from_video`` that makes the matched rays
     meet; the pairs are those it maps within ``tol_m`` on the partial meshes (its support).
@@ -124,9 +134,43 @@ def refine_by_rays(
         if inliers.all() or inliers.sum() < min_pairs:
             break
         keep = keep[inliers]
-    final = pair_residuals_px(best, _rays(ref, keep[:, 0]), _rays(video, keep[:, 1]))
+    a, b = _rays(ref, keep[:, 0]), _rays(video, keep[:, 1])
+    # the step from the start, in the pinned directions only
+    x_fit = _params_between(start, best, centre, turn)
+    scale = np.array(([_rms_radius(ref.points[keep[:, 0]], centre)] * 3 if turn else [])
+                     + [1.0] * 3)  # rotation in metres at the matches' RMS radius  # fmt: skip
+    std_m, basis = pinned_directions(lambda x: pair_residuals_px(_moved(full(x), start, centre),
+                                                                 a, b), x_fit, scale)  # fmt: skip
+    kept = basis[:, std_m <= max_std_m]
+    x_kept = scale**-1 * (kept @ (kept.T @ (scale * x_fit)))
+    best = _moved(full(x_kept), start, centre)
+    final = pair_residuals_px(best, a, b)
     shift = (best[:3, :3] @ np.linalg.inv(start[:3, :3]) @ (centre - start[:3, 3])
              + best[:3, 3]) - centre  # fmt: skip
     return RayFit(best, len(keep), before, float(np.median(final)),
                   rotation_angle_deg(best[:3, :3] @ start[:3, :3].T),
-                  float(np.linalg.norm(shift)))  # fmt: skip
+                  float(np.linalg.norm(shift)), std_m.tolist())  # fmt: skip
+
+
+def _rms_radius(points: np.ndarray, centre: np.ndarray) -> float:
+    return float(np.sqrt(((points - centre) ** 2).sum(1).mean()))
+
+
+def _params_between(start: np.ndarray, end: np.ndarray, centre: np.ndarray, turn: bool):
+    """x with ``_moved(x, start, centre) == end`` (rotation vector, shift; shift only)."""
+    r = end[:3, :3] @ start[:3, :3].T
+    w = Rotation.from_matrix(r).as_rotvec()
+    t = end[:3, 3] - (r @ (start[:3, 3] - centre) + centre)
+    return np.concatenate([w, t]) if turn else t
+
+
+def pinned_directions(residuals, x: np.ndarray, scale: np.ndarray, h: float = 1e-6):
+    """Standard errors [K] (metres: rotations at ``scale``) of the fit's eigen-directions
+    and those directions [K, K] (columns, in scaled units ``scale * x``): from the
+    residuals' Jacobian at x (finite differences) and their RMS."""
+    r0 = residuals(x)
+    steps = np.eye(len(x)) * h / scale  # [K, K] rows: h in each scaled coordinate
+    jac = np.stack([(residuals(x + dx) - r0) / h for dx in steps], 1)  # [2N, K]
+    sigma2 = float(np.mean(r0**2))
+    lam, vec = np.linalg.eigh(jac.T @ jac)
+    return np.sqrt(sigma2 / np.maximum(lam, 1e-300)), vec
