@@ -463,6 +463,11 @@ class RegisterParams(Section):
     )
     seed: int = 0
 
+    @field_validator("feature_refine", mode="before")
+    @classmethod
+    def _off_is_false(cls, v):
+        return "off" if v is False else v  # YAML reads a bare `off` as false
+
     @field_validator("points")
     @classmethod
     def _three_pairs(cls, points: dict[str, list[PointPair]]) -> dict[str, list[PointPair]]:

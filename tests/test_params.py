@@ -48,6 +48,14 @@ def test_video_ids_validated(vid):
         parse_params({"videos": {vid: {"path": "x.mp4"}}}, "videos")
 
 
+def test_a_bare_off_in_yaml_is_the_off_choice():
+    raw = yaml.safe_load("register:\n  feature_refine: off\n")  # YAML 1.1: false
+    assert raw["register"]["feature_refine"] is False
+    assert parse_params(raw, "register")["register"].feature_refine == "off"
+    with pytest.raises(ParamsError, match="register.feature_refine"):
+        parse_params({"register": {"feature_refine": True}}, "register")
+
+
 def test_stage_reads_only_its_section():
     # a broken sfm section does not stop the frames stage from loading its own
     raw = {"frames": {"fps": 2}, "sfm": {"matcher": "nope"}}
