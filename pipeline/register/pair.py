@@ -309,7 +309,7 @@ def register_pair(
     hyps = choose(hyps, p.iou_tie, p.photo_margin, p.feature_min_places)
     warn = ambiguity(hyps, p.iou_tie, p.photo_margin, p.feature_min_places)
     ray_fit = None
-    if feats is not None and p.feature_refine != "off" and not points:
+    if feats is not None and p.feature_refine != "off":  # after the manual points too
         hyps[0], ray_fit = _by_rays(hyps[0], feats, p, sil_ref, sil_vid, ref.views, video.views)
     best = hyps[0]
     if best.iou_mean < p.min_iou:
