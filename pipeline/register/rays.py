@@ -4,9 +4,9 @@ A matched pair is the same print seen by a camera of each video. Its two rays (e
 video's metric board frame) meet only where ``ref_from_video`` is right, so the fit that
 makes all rays meet is found without the partial meshes, whose faces stand a few tenths of
 a millimetre out and whose ends are guessed by the field. ICP, the table contact and the
-silhouettes all go through those meshes and the masks, and on the demo box, the HOPE milk
-carton and soup they placed the flipped video 0.6-1.6 mm too high against what the
-videos' own cameras call for; the matches' rays put it within 0.25 mm (docs/benchmarks.md).
+silhouettes all go through those meshes and the masks, and on nine kept projects they
+placed the flipped video up to 1.2 mm too high (|z| 0.55 mm on average against the truth);
+after the rays' shift |z| is 0.23 mm on average (docs/benchmarks.md).
 
 Each pair gives the midpoint of its rays' closest points; its residual is that point's
 distance from each ray over its depth, times the frame's focal length: pixels. The fit
