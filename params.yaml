@@ -206,7 +206,7 @@ register:
   feature_views: 24            # frames per video whose SIFT matches decide tied fits (0: off)
   feature_ratio: 0.7           # ratio test against the nearest descriptor elsewhere on the object
   feature_min_places: 6        # fewer matched places than this decide nothing
-  feature_refine: shift        # the chosen fit shifted to where its matches' rays meet (full: turned too)
+  feature_refine: auto         # the chosen fit shifted to where its matches' rays meet, turned too where that brings them far closer (shift, full, off)
   seed: 0
 
 # `neuralmeshing synth` (not a DVC stage): how data/capture was generated.

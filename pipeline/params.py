@@ -454,9 +454,9 @@ class RegisterParams(Section):
     feature_min_places: int = Field(
         6, ge=1, description="fewer supported places than this: the matches do not decide"
     )
-    feature_refine: Literal["shift", "full", "off"] = Field(
-        "shift", description="shift the chosen fit to where its matches' rays meet (rays.py); "
-        "full: turn it too"
+    feature_refine: Literal["auto", "shift", "full", "off"] = Field(
+        "auto", description="shift the chosen fit to where its matches' rays meet (rays.py); "
+        "full: turn it too; auto: turn it too where that brings the rays much closer"
     )
     feature_refine_max_px: float = Field(
         1.0, gt=0, description="keep that move only if the rays then meet within this median"

@@ -11,7 +11,7 @@ import numpy as np
 
 from pipeline.geometry import make_transform, rotation_angle_deg, rotation_from_axis_angle
 from pipeline.register.features import FeatureCloud
-from pipeline.register.rays import midpoints, pair_residuals_px, refine_by_rays
+from pipeline.register.rays import fit_by_rays, midpoints, pair_residuals_px, refine_by_rays
 
 FOCAL_PX = 550.0
 
@@ -140,6 +140,22 @@ def test_a_direction_the_rays_do_not_pin_is_left_alone():
     assert np.linalg.norm(left - (left @ view) * view) < 2e-4, left  # across it: fixed
     full = refine_by_rays(ref, vid, pairs, start, tol_m=0.01, max_std_m=1.0)
     assert np.linalg.norm(full.ref_from_video[:3, 3] - fit.ref_from_video[:3, 3]) > 5e-4
+
+
+def test_auto_turns_only_where_the_shift_leaves_the_rays_apart():
+    rng = np.random.default_rng(6)
+    ref, vid, pairs, truth = _scene(rng)
+    centre = np.array([0.0, 0.0, 0.055])
+    turned = make_transform(rotation_from_axis_angle([0.3, 1, 0.2], np.radians(1.5)),
+                            np.zeros(3)) @ truth  # an ICP turn 1.5 deg off  # fmt: skip
+    fit, other = fit_by_rays(ref, vid, pairs, turned, 0.01, "auto")
+    assert fit.moved_deg > 1.3 and other.moved_deg == 0.0  # the turn, not the shift
+    assert _off(fit.ref_from_video, truth, centre)[0] < 0.2
+    shifted = truth.copy()
+    shifted[:3, 3] += [0.0, 0.001, 0.0015]  # a turn already right: the shift is enough
+    fit, other = fit_by_rays(ref, vid, pairs, shifted, 0.01, "auto")
+    assert fit.moved_deg == 0.0 and other.moved_deg > 0.0
+    assert fit_by_rays(ref, vid, pairs, turned, 0.01, "shift")[0].moved_deg == 0.0
 
 
 def test_too_few_supported_pairs_fit_nothing():

@@ -39,7 +39,7 @@ from pipeline.register.features import (
     match_features,
     supported_places,
 )
-from pipeline.register.rays import RayFit, refine_by_rays
+from pipeline.register.rays import fit_by_rays
 from pipeline.register.spin import SurfacePrint, spin_axes, spin_fits
 from pipeline.register.validate import (
     Silhouettes,
@@ -329,13 +329,13 @@ def register_pair(
 
 def _by_rays(best: Hypothesis, feats, p, sil_ref: Silhouettes, sil_vid: Silhouettes,
              ref_views: ViewSet, video_views: ViewSet) -> tuple[Hypothesis, dict | None]:
-    """The chosen fit shifted (``feature_refine: full``: and turned) to where its matches'
-    rays meet, if they are enough and the move is a fine one (``feature_refine_max_px``,
-    ``feature_tol_m``, 2 deg); its scores redone."""
+    """The chosen fit shifted (``feature_refine: full``, or ``auto`` where that brings the
+    rays much closer: and turned) to where its matches' rays meet, if they are enough and
+    the move is a fine one (``feature_refine_max_px``, ``feature_tol_m``, 2 deg); its
+    scores redone."""
     if (best.feature_places or 0) < p.feature_min_places:
         return best, None
-    fit: RayFit | None = refine_by_rays(*feats, best.ref_from_video, p.feature_tol_m,
-                                        turn=p.feature_refine == "full")  # fmt: skip
+    fit, other = fit_by_rays(*feats, best.ref_from_video, p.feature_tol_m, p.feature_refine)
     if fit is None:
         return best, None
     t = fit.ref_from_video
@@ -346,6 +346,8 @@ def _by_rays(best: Hypothesis, feats, p, sil_ref: Silhouettes, sil_vid: Silhouet
     kept = bool(fit.median_px <= p.feature_refine_max_px and fit.moved_m <= p.feature_tol_m
                 and fit.moved_deg <= 2.0 and both.mean() >= best.iou_mean - RAYS_IOU_DROP)
     record = {**fit.to_dict(), "iou_mean": round(float(both.mean()), 4), "kept": kept}
+    if other is not None:
+        record["other_median_px"] = round(other.median_px, 3)  # the fit auto did not take
     if not kept:
         return best, record
     return replace(best, label=f"{best.label} + rays", ref_from_video=t,

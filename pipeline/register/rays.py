@@ -14,7 +14,8 @@ is a shift (and with ``turn`` a rotation about the matches' centroid), by Huber-
 least squares (scipy), from the chosen hypothesis; pairs off by more than ``outlier_px``
 are dropped and the fit repeated.
 
-The shift alone is the default (``register.feature_refine: shift``). Each pair pins one
+The shift alone is the default's first choice (``register.feature_refine: auto``; it
+turns too only where the shift leaves the rays far apart, ``fit_by_rays``). Each pair pins one
 direction only (across its epipolar plane), and the turn came out 0.4-1.0 deg off on the
 Fuze bottle and the HOPE soup, 5-6 times its own standard error, where the shapes had it
 within 0.2-0.46 deg: the videos' cameras carry small systematic errors that a turn absorbs.
@@ -38,6 +39,12 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.geometry import rotation_angle_deg, rotation_from_axis_angle
 from pipeline.register.features import FeatureCloud
+
+# auto: the turn too where it brings the rays' median under this share of the shift's.
+# The fresh demo's 1.71 deg ICP turn: 0.08 vs 0.30 px (the turn then 0.15 deg off); on the
+# nine kept projects 0.69-1.1 of it, and on the soup and Fuze, where the full fit's turn
+# was the worse one, 1.08-1.1
+AUTO_TURN_RATIO = 0.5
 
 
 @dataclass
@@ -174,3 +181,18 @@ def pinned_directions(residuals, x: np.ndarray, scale: np.ndarray, h: float = 1e
     sigma2 = float(np.mean(r0**2))
     lam, vec = np.linalg.eigh(jac.T @ jac)
     return np.sqrt(sigma2 / np.maximum(lam, 1e-300)), vec
+
+
+def fit_by_rays(ref: FeatureCloud, video: FeatureCloud, pairs: np.ndarray,
+                ref_from_video: np.ndarray, tol_m: float,
+                mode: str) -> tuple[RayFit | None, RayFit | None]:  # fmt: skip
+    """``mode`` shift | full | auto -> (the fit, the other one auto tried and did not take).
+    auto: the shift, or the full fit where its median is under ``AUTO_TURN_RATIO`` of the
+    shift's (the shape's turn was off, and only a turn brings the rays together)."""
+    fit = refine_by_rays(ref, video, pairs, ref_from_video, tol_m, turn=mode == "full")
+    if mode != "auto" or fit is None:
+        return fit, None
+    turned = refine_by_rays(ref, video, pairs, ref_from_video, tol_m, turn=True)
+    if turned is not None and turned.median_px < AUTO_TURN_RATIO * fit.median_px:
+        return turned, fit
+    return fit, turned
