@@ -77,11 +77,9 @@ def keypoint_rays(uv_px: np.ndarray, intr: Intrinsics,
     return np.repeat(mesh_from_cam[None, :3, 3], len(d), 0), d
 
 
-def lift_keypoints(sil: Silhouettes, uv_px: np.ndarray, intr: Intrinsics,
-                   cam_from_mesh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """Mesh points [M, 3] where the rays through pixels ``uv_px`` [N, 2] first hit the
-    mesh, and which of the N hit [N] bool."""
-    o, d = keypoint_rays(uv_px, intr, cam_from_mesh)
+def lift_rays(sil: Silhouettes, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mesh points [M, 3] where rays (o, d) [N, 3] first hit the mesh, and which of the N
+    hit [N] bool."""
     rays = o3d.core.Tensor(np.concatenate([o, d], 1).astype(np.float32))
     t = sil.scene.cast_rays(rays)["t_hit"].numpy()
     hit = np.isfinite(t)
@@ -109,13 +107,13 @@ def feature_cloud(sil: Silhouettes, views: ViewSet, shading_px: float = 8.0,
         if desc is None or not len(kps):
             continue
         uv = np.array([kp.pt for kp in kps], np.float64)  # [N, 2], pixel centres at integers
-        p, hit = lift_keypoints(sil, uv, k, cfw)
-        o, d = keypoint_rays(uv[hit], k, cfw)
+        o, d = keypoint_rays(uv, k, cfw)
+        p, hit = lift_rays(sil, o, d)
         pts.append(p)
         descs.append(root_sift(desc[hit]))
-        origins.append(o)
-        dirs.append(d)
-        focal.append(np.full(len(o), 0.5 * (k.fx + k.fy)))
+        origins.append(o[hit])
+        dirs.append(d[hit])
+        focal.append(np.full(int(hit.sum()), 0.5 * (k.fx + k.fy)))
     if not pts:
         return FeatureCloud.empty()
     return FeatureCloud(*(np.concatenate(x) for x in (pts, descs, origins, dirs, focal)))

@@ -46,9 +46,9 @@ from pipeline.register.validate import (
     ViewSet,
     color_agreement,
     mean_iou,
+    pair_ious,
     photo_consistency,
     refine_translation,
-    silhouette_ious,
 )
 
 REFINE_MARGIN = 0.15  # silhouette refinement moves IoU by a few hundredths, not by this
@@ -293,8 +293,7 @@ def register_pair(
         if p.silhouette_refine and mean_iou(sil_ref, sil_vid, ref.views, video.views,
                                             t) >= p.min_iou - REFINE_MARGIN:  # fmt: skip
             t, _ = refine_translation(sil_ref, sil_vid, ref.views, video.views, t)
-        a = silhouette_ious(sil_ref, video.views, np.linalg.inv(t))  # [Nv]
-        b = silhouette_ious(sil_vid, ref.views, t)  # [Nr]
+        a, b = pair_ious(sil_ref, sil_vid, ref.views, video.views, t)  # [Nv], [Nr]
         both = np.concatenate([a, b])
         moved = vid_pts @ t[:3, :3].T + t[:3, 3]
         corr = color_agreement(moved, vid_rgb, ref_pts, ref_rgb, dists[-1])
@@ -339,8 +338,7 @@ def _by_rays(best: Hypothesis, feats, p, sil_ref: Silhouettes, sil_vid: Silhouet
     if fit is None:
         return best, None
     t = fit.ref_from_video
-    a = silhouette_ious(sil_ref, video_views, np.linalg.inv(t))
-    b = silhouette_ious(sil_vid, ref_views, t)
+    a, b = pair_ious(sil_ref, sil_vid, ref_views, video_views, t)
     both = np.concatenate([a, b])
     # the masks' feet bias the silhouettes by ~0.002 (demo box), a wrong shift by far more
     kept = bool(fit.median_px <= p.feature_refine_max_px and fit.moved_m <= p.feature_tol_m

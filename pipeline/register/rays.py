@@ -37,7 +37,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from pipeline.geometry import rotation_angle_deg, rotation_from_axis_angle
+from pipeline.geometry import rotation_angle_deg, transform_points
 from pipeline.register.features import FeatureCloud
 
 # auto: the turn too where it brings the rays' median under this share of the shift's.
@@ -85,8 +85,7 @@ def ray_error_px(x: np.ndarray, o: np.ndarray, d: np.ndarray, focal_px: np.ndarr
 
 def _moved(x: np.ndarray, start: np.ndarray, centre: np.ndarray) -> np.ndarray:
     """``start`` turned by rotation vector x[:3] about ``centre`` and shifted by x[3:]."""
-    angle = float(np.linalg.norm(x[:3]))
-    r = np.eye(3) if angle < 1e-15 else rotation_from_axis_angle(x[:3] / angle, angle)
+    r = Rotation.from_rotvec(x[:3]).as_matrix()
     out = np.eye(4)
     out[:3, :3] = r @ start[:3, :3]
     out[:3, 3] = r @ (start[:3, 3] - centre) + centre + x[3:]
@@ -152,8 +151,7 @@ def refine_by_rays(
     x_kept = scale**-1 * (kept @ (kept.T @ (scale * x_fit)))
     best = _moved(full(x_kept), start, centre)
     final = pair_residuals_px(best, a, b)
-    shift = (best[:3, :3] @ np.linalg.inv(start[:3, :3]) @ (centre - start[:3, 3])
-             + best[:3, 3]) - centre  # fmt: skip
+    shift = transform_points(best @ np.linalg.inv(start), centre[None])[0] - centre
     return RayFit(best, len(keep), before, float(np.median(final)),
                   rotation_angle_deg(best[:3, :3] @ start[:3, :3].T),
                   float(np.linalg.norm(shift)), std_m.tolist())  # fmt: skip

@@ -194,12 +194,19 @@ def high_pass(points: np.ndarray, values: np.ndarray, k: int = HIGH_PASS_K) -> n
     return values - values[idx].mean(1)
 
 
+def pair_ious(sil_ref: Silhouettes, sil_vid: Silhouettes, ref_views: ViewSet,
+              video_views: ViewSet, ref_from_video: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Silhouette IoUs of the reference mesh in the video's frames [Nv] and of the video's
+    mesh in the reference's frames [Nr]."""
+    a = silhouette_ious(sil_ref, video_views, np.linalg.inv(ref_from_video))
+    return a, silhouette_ious(sil_vid, ref_views, ref_from_video)
+
+
 def mean_iou(sil_ref: Silhouettes, sil_vid: Silhouettes, ref_views: ViewSet,
              video_views: ViewSet, ref_from_video: np.ndarray) -> float:
     """Mean silhouette IoU of both meshes in the other video's frames."""
-    a = silhouette_ious(sil_ref, video_views, np.linalg.inv(ref_from_video))
-    b = silhouette_ious(sil_vid, ref_views, ref_from_video)
-    return float(np.concatenate([a, b]).mean())
+    return float(np.concatenate(pair_ious(sil_ref, sil_vid, ref_views, video_views,
+                                          ref_from_video)).mean())  # fmt: skip
 
 
 def refine_translation(
