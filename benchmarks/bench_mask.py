@@ -34,6 +34,7 @@ from pipeline.io.stage_inputs import read_frames  # noqa: E402
 from pipeline.mask import segment_video  # noqa: E402
 from pipeline.mask.views import iou  # noqa: E402
 from pipeline.params import MarkerParams, MaskBox, MaskParams, SynthParams  # noqa: E402
+from pipeline.render.metrics import boundary_offsets_px, offset_stats  # noqa: E402
 from tests._shared import shared_data  # noqa: E402
 from tests.test_mask_capture import board_frame_views, front_end  # noqa: E402
 
@@ -55,18 +56,20 @@ def bench_capture(capture: Path, work: Path, videos: list[str], p: MaskParams) -
         res, wall, cpu = timed(segment_video, views, p, points=points, table=True)
         index = {f["name"]: f["source_index"] for f in read_frames(inputs["frames"])[1]}
         truth = gt.videos[video]
-        ious = np.array([iou(m, truth.mask(index[n]))
-                         for n, m in zip(res.names, res.masks, strict=True)])  # fmt: skip
+        pairs = [(m, truth.mask(index[n])) for n, m in zip(res.names, res.masks, strict=True)]
+        ious = np.array([iou(m, t) for m, t in pairs])
+        # the outline's offsets (px, + outward): IoU hides a 1 px bias, a field does not
+        outline = offset_stats(np.concatenate([boundary_offsets_px(m, t) for m, t in pairs]))
         h, w = views[0].shape
         out[video] = {
             "n_frames": len(views), "size_px": [w, h], "wall_s": wall, "cpu_s": cpu,
             "s_per_frame": round(wall / len(views), 3),
             "cpu_s_per_frame": round(cpu / len(views), 3),
             "iou_mean": round(float(ious.mean()), 4), "iou_min": round(float(ious.min()), 4),
-            "n_usable": int(sum(res.usable)), "rounds": res.rounds,
+            "n_usable": int(sum(res.usable)), "rounds": res.rounds, "outline_px": outline,
         }  # fmt: skip
         log.info("%s/%s: %s", capture.name, video, {k: out[video][k] for k in
-                 ("s_per_frame", "iou_mean", "iou_min", "n_usable")})  # fmt: skip
+                 ("s_per_frame", "iou_mean", "iou_min", "n_usable", "outline_px")})  # fmt: skip
     return out
 
 

@@ -55,7 +55,14 @@ from pipeline.render.compare import (
 )
 from pipeline.render.evaluate import EvalView, masked_target
 from pipeline.render.mesh_render import MeshRenderer
-from pipeline.render.metrics import ErrorSums, image_errors, mask_iou, summarize
+from pipeline.render.metrics import (
+    ErrorSums,
+    boundary_offsets_px,
+    image_errors,
+    mask_iou,
+    offset_stats,
+    summarize,
+)
 
 
 @dataclass(frozen=True)
@@ -208,6 +215,29 @@ def extents_error(rec_vertices: np.ndarray, gt_vertices: np.ndarray) -> dict:
     return {"axes": ["length", "width", "height"], "extents_mm": rec.tolist(),
             "gt_extents_mm": gt.tolist(), "error_mm": (rec - gt).tolist(),
             "rel_error": rel.tolist(), "max_abs_rel_error": float(np.abs(rel).max())}  # fmt: skip
+
+
+def outline_offsets(views: Sequence[tuple[str, EvalView]], truth: MeshRenderer,
+                    mesh: MeshRenderer) -> dict:  # fmt: skip
+    """How far the masks' and the mesh's outlines stand out of the true object's (px, +
+    outward; render.metrics.boundary_offsets_px), all in the pipeline's own cameras, per
+    video and over all: (video, view) pairs with the masks the fields trained on. A mesh
+    that is right on average (Chamfer) can still be wide where its masks leak; the
+    extents add the worst of both sides."""
+    per: dict[str, dict[str, list]] = {}
+    for video, v in views:
+        true_sil = truth.render(v.intrinsics, v.cam_from_world).mask
+        got = per.setdefault(video, {"masks": [], "mesh": []})
+        if v.mask is not None:
+            got["masks"].append(boundary_offsets_px(v.mask, true_sil))
+        got["mesh"].append(boundary_offsets_px(mesh.render(v.intrinsics, v.cam_from_world).mask,
+                                               true_sil))  # fmt: skip
+    out = {video: {k: offset_stats(np.concatenate(o) if o else np.zeros(0)) for k, o in d.items()}
+           for video, d in per.items()}  # fmt: skip
+    out["all"] = {k: offset_stats(np.concatenate([x for d in per.values() for x in d[k]] or
+                                                 [np.zeros(0)]))
+                  for k in ("masks", "mesh")}  # fmt: skip
+    return out
 
 
 def scale_error(est_centers: np.ndarray, gt_centers: np.ndarray) -> dict:

@@ -39,6 +39,7 @@ from pipeline.evaluate import (
     Candidate,
     candidates_from_manifest,
     extents_error,
+    outline_offsets,
     scale_error,
     score_frame,
     score_row,
@@ -118,8 +119,10 @@ def gt_camera_centers(
 
 
 def geometry(cfg: EvalParams, gt: GroundTruth, reg: Registration, views, frames_root: Path,
-             meshes: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict:  # fmt: skip
-    """Protocol step 5: surface errors per mesh, extents and scale errors."""
+             meshes: dict[str, tuple[np.ndarray, np.ndarray]],
+             evaluated: list[tuple[str, EvalView]]) -> dict:  # fmt: skip
+    """Protocol step 5: surface errors per mesh, extents and scale errors, and the masks'
+    and the mesh's outlines against the true object's at the ``evaluated`` frames."""
     if reg.reference not in gt.videos:
         raise InputError(f"ground truth {gt.path} has videos {sorted(gt.videos)}, not the "
                          f"reference {reg.reference!r}: set eval.ground_truth: null")  # fmt: skip
@@ -129,6 +132,8 @@ def geometry(cfg: EvalParams, gt: GroundTruth, reg: Registration, views, frames_
         out[name] = surface_metrics(v, f, truth.vertices, truth.triangles, cfg.gt_samples,
                                     cfg.seed, cfg.within_m)  # fmt: skip
     out["extents"] = extents_error(meshes["vertex_colors"][0], truth.vertices)
+    out["outlines_px"] = outline_offsets(evaluated, MeshRenderer(truth.vertices, truth.triangles),
+                                         MeshRenderer(*meshes["vertex_colors"]))  # fmt: skip
     centres = gt_camera_centers(gt, reg, views, frames_root)
     if centres:
         est = np.concatenate([e for e, _ in centres.values()])
@@ -173,12 +178,13 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     renderers = {"textured": MeshRenderer.from_textured(textured),
                  "vertex_colors": MeshRenderer(verts, faces, colors)}  # fmt: skip
     scores: dict[str, list] = {k: [] for k in MESHES}
-    rows, images = [], {}
+    rows, images, evaluated = [], {}, []
     pairs = list(zip(chosen, drawn, strict=True))
     for i, (c, v) in enumerate(tqdm(pairs, desc="evaluate", unit="frame", disable=None,
                                     file=sys.stderr)):  # fmt: skip
         ev = EvalView(v.name, v.image, v.mask, v.intrinsics, v.cam_from_world)
         per = {k: score_frame(r, ev) for k, r in renderers.items()}
+        evaluated.append((c.video, ev))
         row = {"index": i, "video": c.video, "frame": c.name, "border_frac": c.border_frac}
         for k in MESHES:
             row |= score_row(k, per[k])
@@ -200,7 +206,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
         meshes = {"textured": (textured.vertices, textured.triangles),
                   "vertex_colors": (verts, faces)}  # fmt: skip
         metrics["geometry"] = geometry(cfg, read_ground_truth(gt_path), reg, views,
-                                       roots["frames"], meshes)  # fmt: skip
+                                       roots["frames"], meshes, evaluated)  # fmt: skip
     metrics["stage_s"] = round(time.perf_counter() - t0, 3)
     write_outputs(outputs, metrics, rows, images)
     t, g = metrics["textured"]["masked"], metrics.get("geometry")

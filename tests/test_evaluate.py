@@ -20,6 +20,7 @@ from pipeline.evaluate import (
     Candidate,
     candidates_from_manifest,
     extents_error,
+    outline_offsets,
     scale_error,
     score_frame,
     select_frames,
@@ -33,6 +34,7 @@ from pipeline.io.mesh import write_obj
 from pipeline.params import EvalParams, VideoParams
 from pipeline.render.evaluate import EvalView
 from pipeline.render.mesh_render import MeshRenderer
+from pipeline.render.metrics import boundary_offsets_px
 from pipeline.synth.scene import make_box
 from stages import evaluate as evaluate_stage
 from tests._gt_workspace import build_workspace, fan_in_roots
@@ -71,6 +73,45 @@ def test_rerender_of_the_mesh_itself_is_near_exact_and_a_shift_is_not(box_views)
         assert d.errors["frame"].psnr > d.errors["masked"].psnr
         n_union = (d.errors["masked"].n // 3)
         assert n_union > max(v.mask.sum(), 1)
+
+
+def test_boundary_offsets_of_grown_and_shrunk_masks():
+    truth = np.zeros((120, 160), bool)
+    truth[30:90, 40:120] = True
+    for k in (-2, -1, 0, 1, 3):
+        grown = np.zeros_like(truth)
+        grown[30 - k:90 + k, 40 - k:120 + k] = True
+        o = boundary_offsets_px(grown, truth)
+        assert len(o) == 2 * (60 + 80) - 4 and np.median(o) == k, k  # every outline pixel
+        # grown: k at every one; shrunk: the corners are further (Euclidean) from the rest
+        assert np.all(o == k) if k >= 0 else np.all((o <= k) & (o >= k * np.sqrt(2))), k
+    leak = truth.copy()
+    leak[50:60, 120:122] = True  # a 2 px leak along 10 rows of one side
+    o = boundary_offsets_px(leak, truth)
+    assert np.sum(o > 0) == 10 and o.max() == 2 and np.median(o) == 0
+    yy, xx = np.mgrid[:200, :200]
+    disc = (yy - 100.0) ** 2 + (xx - 100.3) ** 2 < 50.2**2
+    for dr in (-3, 2):
+        other = (yy - 100.0) ** 2 + (xx - 100.3) ** 2 < (50.2 + dr) ** 2
+        assert abs(np.median(boundary_offsets_px(other, disc)) - dr) <= 0.4, dr
+    assert len(boundary_offsets_px(truth, np.zeros_like(truth))) == 0
+
+
+def test_outline_offsets_see_a_grown_mesh_and_a_leaking_mask(box_views):
+    box, views = box_views
+    c = box.vertices.mean(0)
+    grown = (box.vertices - c) * 1.06 + c  # 2-3 mm wider each side: 1-2 px here
+    leaky = []
+    for v in views:
+        m = v.mask.copy()
+        m[:, :-2] |= v.mask[:, 2:]  # every left edge 2 px further out
+        leaky.append(("upright", EvalView(v.name, v.image, m, v.intrinsics, v.cam_from_world)))
+    truth = MeshRenderer.from_textured(box)
+    out = outline_offsets(leaky, truth, MeshRenderer(grown, box.triangles))
+    assert out["all"]["mesh"]["median"] >= 1.0 and out["all"]["mesh"]["p10"] >= 0
+    assert out["upright"]["masks"]["p90"] == 2.0 and out["all"]["masks"]["median"] == 0.0
+    same = outline_offsets([("v", v) for v in views], truth, truth)
+    assert same["v"]["mesh"]["p99"] == 0 and same["v"]["masks"]["p99"] == 0
 
 
 def test_frame_selection_is_deterministic_and_skips_border_and_unusable_frames():
@@ -161,6 +202,10 @@ def test_evaluate_stage_writes_metrics_csv_images_and_truth_errors(fan_in):
     assert g["vertex_colors"]["chamfer_mm"] < 0.01 and g["textured"]["completeness_within"] == 1
     assert max(map(abs, g["extents"]["error_mm"])) < 0.01
     assert abs(g["scale"]["scale_error"]) < 1e-6  # GT cameras
+    # GT masks and the GT mesh at GT cameras: both outlines on the true one
+    for k in ("masks", "mesh"):
+        got = g["outlines_px"][VIDEO][k]
+        assert got["n"] > 100 and got["median"] == 0, (k, got)
     again = outputs_in(root, "again")
     evaluate_stage.main(params, ins, again)
     assert again["csv"].read_text() == outs["csv"].read_text()  # same frames, same numbers

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 
@@ -109,3 +110,35 @@ def summarize(per_view: list[dict[str, ErrorSums]]) -> dict:
         out[key] = {**pooled.to_dict(), "psnr_mean_of_views": float(np.mean(psnrs)),
                     "psnr_min_of_views": float(np.min(psnrs)), "n_views": len(views)}  # fmt: skip
     return out
+
+
+def boundary_offsets_px(mask: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Signed offsets (px, + = ``mask`` reaches further out) of mask's outline from the
+    outline of ``truth`` (both bool [H, W]), one per pixel of truth's inner boundary: an
+    object pixel inside ``mask`` that is d px from mask's nearest background pixel has
+    mask's outline d - 1 px past truth's; one outside ``mask``, d px from mask's nearest
+    object pixel, has it d px inside. IoU hides a 1 px bias on a 300 px object (~1 %);
+    these do not, and a field follows its masks' outlines (the demo box's sides do)."""
+    m = np.asarray(mask, bool)
+    t = np.asarray(truth, bool)
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))  # a 4-neighbour outside
+    inner = t & ~cv2.erode(t.astype(np.uint8), cross).astype(bool)
+    if not inner.any():
+        return np.zeros(0)
+    pad = ((1, 1), (1, 1))  # the image's border counts as background for both
+    d_out = cv2.distanceTransform(np.pad(m, pad).astype(np.uint8), cv2.DIST_L2,
+                                  cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]  # fmt: skip
+    d_in = cv2.distanceTransform(np.pad(~m, pad, constant_values=True).astype(np.uint8),
+                                 cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]  # fmt: skip
+    return np.where(m, d_out - 1.0, -d_in)[inner].astype(float)
+
+
+def offset_stats(offsets: np.ndarray) -> dict:
+    """median / mean / p10 / p90 / p99 of boundary offsets (px), and how many."""
+    o = np.asarray(offsets, float)
+    if not o.size:
+        return {"n": 0}
+    q = np.percentile(o, [10, 50, 90, 99])
+    return {"n": int(o.size), "mean": round(float(o.mean()), 3), "p10": round(float(q[0]), 3),
+            "median": round(float(q[1]), 3), "p90": round(float(q[2]), 3),
+            "p99": round(float(q[3]), 3)}  # fmt: skip
