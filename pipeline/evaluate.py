@@ -108,6 +108,7 @@ class FrameScore:
     mask_iou: float | None
     render: np.ndarray  # [H, W, 3] float in [0, 1]
     target: np.ndarray  # [H, W, 3] float, masked frame
+    silhouette: np.ndarray | None = None  # [H, W] bool: the mesh's (outline_offsets)
 
 
 def score_frame(renderer: MeshRenderer, view: EvalView) -> FrameScore:
@@ -116,7 +117,7 @@ def score_frame(renderer: MeshRenderer, view: EvalView) -> FrameScore:
     target = masked_target(view, renderer.background)
     errors = image_errors(out.rgb, target, out.mask, view.mask)
     iou = mask_iou(out.mask, view.mask) if view.mask is not None else None
-    return FrameScore(errors, iou, out.rgb, target)
+    return FrameScore(errors, iou, out.rgb, target, out.mask)
 
 
 def summarize_scores(scores: Sequence[FrameScore]) -> dict:
@@ -217,27 +218,29 @@ def extents_error(rec_vertices: np.ndarray, gt_vertices: np.ndarray) -> dict:
             "rel_error": rel.tolist(), "max_abs_rel_error": float(np.abs(rel).max())}  # fmt: skip
 
 
-def outline_offsets(views: Sequence[tuple[str, EvalView]], truth: MeshRenderer,
-                    mesh: MeshRenderer) -> dict:  # fmt: skip
+def outline_offsets(views: Sequence[tuple[str, EvalView, np.ndarray]],
+                    truth: MeshRenderer) -> dict:  # fmt: skip
     """How far the masks' and the mesh's outlines stand out of the true object's (px, +
     outward; render.metrics.boundary_offsets_px), all in the pipeline's own cameras, per
-    video and over all: (video, view) pairs with the masks the fields trained on. A mesh
-    that is right on average (Chamfer) can still be wide where its masks leak; the
-    extents add the worst of both sides."""
+    video and over all. views: (video, view with the mask the fields trained on, the
+    mesh's silhouette there as score_frame rendered it). A mesh that is right on average
+    (Chamfer) can still be wide where its masks leak; the extents add the worst of both
+    sides."""
     per: dict[str, dict[str, list]] = {}
-    for video, v in views:
+    for video, v, mesh_sil in views:
         true_sil = truth.render(v.intrinsics, v.cam_from_world).mask
         got = per.setdefault(video, {"masks": [], "mesh": []})
         if v.mask is not None:
             got["masks"].append(boundary_offsets_px(v.mask, true_sil))
-        got["mesh"].append(boundary_offsets_px(mesh.render(v.intrinsics, v.cam_from_world).mask,
-                                               true_sil))  # fmt: skip
-    out = {video: {k: offset_stats(np.concatenate(o) if o else np.zeros(0)) for k, o in d.items()}
-           for video, d in per.items()}  # fmt: skip
-    out["all"] = {k: offset_stats(np.concatenate([x for d in per.values() for x in d[k]] or
-                                                 [np.zeros(0)]))
-                  for k in ("masks", "mesh")}  # fmt: skip
+        got["mesh"].append(boundary_offsets_px(mesh_sil, true_sil))
+    every = {k: [o for d in per.values() for o in d[k]] for k in ("masks", "mesh")}
+    out = {video: {k: _pooled_offsets(o) for k, o in d.items()} for video, d in per.items()}
+    out["all"] = {k: _pooled_offsets(o) for k, o in every.items()}
     return out
+
+
+def _pooled_offsets(offsets: list[np.ndarray]) -> dict:
+    return offset_stats(np.concatenate(offsets) if offsets else np.zeros(0))
 
 
 def scale_error(est_centers: np.ndarray, gt_centers: np.ndarray) -> dict:

@@ -120,7 +120,7 @@ def gt_camera_centers(
 
 def geometry(cfg: EvalParams, gt: GroundTruth, reg: Registration, views, frames_root: Path,
              meshes: dict[str, tuple[np.ndarray, np.ndarray]],
-             evaluated: list[tuple[str, EvalView]]) -> dict:  # fmt: skip
+             evaluated: list[tuple[str, EvalView, np.ndarray]]) -> dict:  # fmt: skip
     """Protocol step 5: surface errors per mesh, extents and scale errors, and the masks'
     and the mesh's outlines against the true object's at the ``evaluated`` frames."""
     if reg.reference not in gt.videos:
@@ -132,8 +132,7 @@ def geometry(cfg: EvalParams, gt: GroundTruth, reg: Registration, views, frames_
         out[name] = surface_metrics(v, f, truth.vertices, truth.triangles, cfg.gt_samples,
                                     cfg.seed, cfg.within_m)  # fmt: skip
     out["extents"] = extents_error(meshes["vertex_colors"][0], truth.vertices)
-    out["outlines_px"] = outline_offsets(evaluated, MeshRenderer(truth.vertices, truth.triangles),
-                                         MeshRenderer(*meshes["vertex_colors"]))  # fmt: skip
+    out["outlines_px"] = outline_offsets(evaluated, MeshRenderer(truth.vertices, truth.triangles))
     centres = gt_camera_centers(gt, reg, views, frames_root)
     if centres:
         est = np.concatenate([e for e, _ in centres.values()])
@@ -184,11 +183,11 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
                                     file=sys.stderr)):  # fmt: skip
         ev = EvalView(v.name, v.image, v.mask, v.intrinsics, v.cam_from_world)
         per = {k: score_frame(r, ev) for k, r in renderers.items()}
-        evaluated.append((c.video, ev))
+        evaluated.append((c.video, ev, per["vertex_colors"].silhouette))  # the full mesh's
         row = {"index": i, "video": c.video, "frame": c.name, "border_frac": c.border_frac}
         for k in MESHES:
             row |= score_row(k, per[k])
-            scores[k].append(replace(per[k], render=None, target=None))  # keep the sums only
+            scores[k].append(replace(per[k], render=None, target=None, silhouette=None))  # sums
         rows.append(row)
         img = side_by_side(v.image, [(k, per[k]) for k in MESHES], cfg.heat_max)
         ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])

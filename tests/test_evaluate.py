@@ -101,16 +101,17 @@ def test_outline_offsets_see_a_grown_mesh_and_a_leaking_mask(box_views):
     box, views = box_views
     c = box.vertices.mean(0)
     grown = (box.vertices - c) * 1.06 + c  # 2-3 mm wider each side: 1-2 px here
-    leaky = []
+    leaky, wide = [], MeshRenderer(grown, box.triangles)
     for v in views:
         m = v.mask.copy()
         m[:, :-2] |= v.mask[:, 2:]  # every left edge 2 px further out
-        leaky.append(("upright", EvalView(v.name, v.image, m, v.intrinsics, v.cam_from_world)))
+        ev = EvalView(v.name, v.image, m, v.intrinsics, v.cam_from_world)
+        leaky.append(("upright", ev, score_frame(wide, ev).silhouette))
     truth = MeshRenderer.from_textured(box)
-    out = outline_offsets(leaky, truth, MeshRenderer(grown, box.triangles))
+    out = outline_offsets(leaky, truth)
     assert out["all"]["mesh"]["median"] >= 1.0 and out["all"]["mesh"]["p10"] >= 0
     assert out["upright"]["masks"]["p90"] == 2.0 and out["all"]["masks"]["median"] == 0.0
-    same = outline_offsets([("v", v) for v in views], truth, truth)
+    same = outline_offsets([("v", v, score_frame(truth, v).silhouette) for v in views], truth)
     assert same["v"]["mesh"]["p99"] == 0 and same["v"]["masks"]["p99"] == 0
 
 
