@@ -73,6 +73,9 @@ mask:
   fg_erode_px: 4           # sure object: the strict hull's silhouette eroded by this
   grabcut_iters: 4
   edge_shrink_px: 1        # geometric: final masks eroded this much (GrabCut keeps mixed edge pixels)
+  consensus_band_px: 3     # outline pixels this deep must lie on a ray through a point the
+  consensus_miss_frac: 0.06  # ... other views' masks hold (all but this share of them,
+  consensus_tol_px: 0.5    # ... each to within this): cuts 1-2 px leaks (0 px band: off)
   hull_iterations: 1       # carve -> reproject -> GrabCut rounds after the first
   hull_miss_frac: 0.1      # share of the views a hull voxel may fall outside of
   plane_cue: true          # table pixels by plane parallax (board frame only)

@@ -138,6 +138,12 @@ class MaskParams(Section):
     edge_shrink_px: int = Field(1, ge=0, description="geometric: final masks eroded by this "
                                 "much; GrabCut keeps the frames' mixed edge pixels (+0.55 px "
                                 "on the demo, -0.34 px after one)")  # fmt: skip
+    consensus_band_px: int = Field(3, ge=0, description="geometric/box: the outline band "
+                                   "whose pixels the other views' masks must back (0: off)")
+    consensus_miss_frac: float = Field(0.06, ge=0, lt=0.5, description="share of the other "
+                                       "views that may disagree in the consensus cut")
+    consensus_tol_px: float = Field(0.5, ge=0, description="... each by this much outside "
+                                    "its mask before it counts as disagreeing")
     hull_iterations: int = Field(1, ge=0, description="carve -> reproject -> GrabCut rounds")
     hull_miss_frac: float = Field(0.1, ge=0, lt=0.5, description="views a voxel may fall out of")
     plane_cue: bool = Field(True, description="table pixels by plane parallax (needs the board)")

@@ -98,7 +98,9 @@ def test_geometric_masks_match_ground_truth(demo, geometric, video):
 
 def test_geometric_masks_have_no_outward_edge_bias(demo, geometric):
     """(area - true area) / true perimeter: +0.55 px before mask.edge_shrink_px (GrabCut
-    keeps the frames' mixed edge pixels), which made the fields' box edges flare."""
+    keeps the frames' mixed edge pixels), which made the fields' box edges flare; -0.34 px
+    after it, -0.62 px with the consensus cut before it (which takes 1-2 px leaks, and
+    mixed pixels the other views do not back). Not outward, and not a pixel inward."""
     bias = []
     for m, true in with_truth(REPO / "data/capture/ground_truth.json", demo[1]["upright"],
                               geometric["upright"]["masks"], "upright"):  # fmt: skip
@@ -106,7 +108,19 @@ def test_geometric_masks_have_no_outward_edge_bias(demo, geometric):
                                        cv2.CHAIN_APPROX_NONE)  # fmt: skip
         perimeter = sum(cv2.arcLength(c, True) for c in contours)
         bias.append((int(m.sum()) - int(true.sum())) / perimeter)
-    assert abs(float(np.mean(bias))) < 0.45, np.mean(bias)
+    assert -0.8 < float(np.mean(bias)) < 0.2, np.mean(bias)
+
+
+def test_geometric_masks_leak_little(demo, geometric):
+    """The outlines against the truth's (pipeline.render.metrics.boundary_offsets_px): 1-2 px
+    leaks where the backdrop looks like the object made a p99 of +2.6 px (upright) before
+    the consensus cut (pipeline/mask/consensus.py) took them."""
+    from pipeline.render.metrics import boundary_offsets_px, offset_stats
+
+    pairs = with_truth(REPO / "data/capture/ground_truth.json", demo[1]["upright"],
+                       geometric["upright"]["masks"], "upright")  # fmt: skip
+    stats = offset_stats(np.concatenate([boundary_offsets_px(m, t) for m, t in pairs]))
+    assert stats["p99"] <= 2.0 and stats["p90"] <= 1.0, stats
 
 
 def test_outputs_follow_the_interface(demo, geometric):

@@ -25,10 +25,12 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.mask.box import segment_box
+from pipeline.mask.consensus import consensus_cut
 from pipeline.mask.geometric import NO_POINTS_HINT, ScenePoints, geometric_region, object_points
 from pipeline.mask.plane import TableCue
 from pipeline.mask.propagate import Refined, refine
 from pipeline.mask.quality import check_video, flag_frames, mask_stats, video_metrics
+from pipeline.mask.refine import clean
 from pipeline.mask.views import View, scene_centre
 from pipeline.params import MaskBox, MaskParams
 
@@ -144,6 +146,21 @@ def _sam2(views, p, points, table, box: MaskBox | None) -> tuple[list[np.ndarray
     return masks, prompt
 
 
+def _consensus(views: list[View], masks: list[np.ndarray], res: Refined, p: MaskParams):
+    """The masks cut to what the other views back near their outlines (consensus.py)."""
+    if p.consensus_band_px <= 0:
+        return masks
+    t0 = time.perf_counter()
+    cut = consensus_cut(views, masks, res.region, p.consensus_band_px, p.consensus_miss_frac,
+                        p.consensus_tol_px, p.n_jobs)  # fmt: skip
+    cut = [clean(c, open_px=0) if c.any() else c for c in cut]
+    removed = [int(np.count_nonzero(m & ~c)) for m, c in zip(masks, cut, strict=True)]
+    res.rounds.append({"round": "consensus", "removed_px_mean": round(float(np.mean(removed)), 1),
+                       "removed_px_max": max(removed),
+                       "wall_s": round(time.perf_counter() - t0, 3)})  # fmt: skip
+    return cut
+
+
 def shrink_edges(mask: np.ndarray, px: int) -> np.ndarray:
     """The mask eroded by ``px`` (4-neighbour steps). GrabCut labels the frames' mixed
     pixels at the object's edge as object: the demo's geometric masks were 0.55 px larger
@@ -177,6 +194,7 @@ def segment_video(
         res = _geometric(views, p, points, table) if p.method == "geometric" else _box(
             views, p, points, table, box)  # fmt: skip
         masks, agreement, rounds = res.masks, res.agreement, res.rounds
+        masks = _consensus(views, masks, res, p)
         if p.method == "geometric":
             masks = [shrink_edges(m, p.edge_shrink_px) for m in masks]
         if box is not None and p.method == "box":
