@@ -138,7 +138,7 @@ class MaskParams(Section):
     edge_shrink_px: int = Field(1, ge=0, description="geometric: final masks eroded by this "
                                 "much; GrabCut keeps the frames' mixed edge pixels (+0.55 px "
                                 "on the demo, -0.34 px after one)")  # fmt: skip
-    consensus_band_px: int = Field(3, ge=0, description="geometric/box: the outline band "
+    consensus_band_px: int = Field(3, ge=0, description="geometric: the outline band "
                                    "whose pixels the other views' masks must back (0: off)")
     consensus_miss_frac: float = Field(0.06, ge=0, lt=0.5, description="share of the other "
                                        "views that may disagree in the consensus cut")

@@ -194,8 +194,10 @@ def segment_video(
         res = _geometric(views, p, points, table) if p.method == "geometric" else _box(
             views, p, points, table, box)  # fmt: skip
         masks, agreement, rounds = res.masks, res.agreement, res.rounds
-        masks = _consensus(views, masks, res, p)
         if p.method == "geometric":
+            # Not in box mode: on DTU's real photos (49 views, a hemisphere) the cut took
+            # the IoU from 0.905 to 0.900 and tripled the time per frame.
+            masks = _consensus(views, masks, res, p)
             masks = [shrink_edges(m, p.edge_shrink_px) for m in masks]
         if box is not None and p.method == "box":
             prompt = {"frame": box.frame, "box_px": list(box.box_px), "source": "user"}
