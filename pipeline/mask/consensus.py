@@ -1,10 +1,11 @@
 """Consensus cut of the masks' outlines: an image-based visual hull at sub-pixel resolution.
 
 GrabCut's masks leak 1-2 px over some rows where a background blob of the object's colour
-touches the outline, and the fields follow their masks: on the demo box the leaks stood
-out as lips of +0.5 to +0.8 mm along the faces' vertical edges, most of the extents'
-excess. The voxel hulls (propagate.py) cannot see them: their voxels are ~1.5 px and the
-carve dilates the masks by a pixel. Here a pixel in a mask's outline band stays object
+touches the outline (the demo's outline offsets from the exact masks: p99 +2.0 to +2.6
+px, the HOPE soup's up to +4 px), and the fields follow their masks. The voxel hulls
+(propagate.py) cannot see such leaks: their voxels are ~1.5 px and the carve dilates the
+masks by a pixel. With this cut the p99 is +1.24 px on the demo, +2.0 to +2.6 on the
+soup (docs/benchmarks.md, "The masks' consensus cut"). A pixel in a mask's outline band stays object
 only if its ray passes through a point that the other views' masks hold, all but a few
 (``max_misses``), each to within ``tol_px`` of its edge (bilinear in a signed distance
 map, so the test is sub-pixel). A leak in one frame is a region beside the object; the
