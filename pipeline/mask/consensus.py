@@ -86,14 +86,15 @@ class SampleSpace:
     grown: np.ndarray  # bool grid.shape
     lo: np.ndarray  # [3]
     hi: np.ndarray  # [3]
-    step_m: float  # a third of a voxel (~0.5 px at the views' depth)
+    step_m: float  # half a voxel (~0.75 px at the views' depth; a grazing ray stays near the
+    # outline for many steps, so a 0.5 px tolerance window is not stepped over)
 
     @classmethod
     def of(cls, region: Region) -> SampleSpace:
         grid = region.grid
         lo, hi = hull_bounds(region.occupied, grid)
         grown = ndimage.binary_dilation(region.occupied, np.ones((3, 3, 3), bool))
-        return cls(grid, grown, lo - grid.voxel_m, hi + grid.voxel_m, grid.voxel_m / 3.0)
+        return cls(grid, grown, lo - grid.voxel_m, hi + grid.voxel_m, grid.voxel_m / 2.0)
 
 
 def ray_samples(
