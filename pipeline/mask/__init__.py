@@ -146,19 +146,21 @@ def _sam2(views, p, points, table, box: MaskBox | None) -> tuple[list[np.ndarray
     return masks, prompt
 
 
-def _consensus(views: list[View], masks: list[np.ndarray], res: Refined, p: MaskParams):
-    """The masks cut to what the other views back near their outlines (consensus.py)."""
+def _consensus(
+    views: list[View], masks: list[np.ndarray], region, p: MaskParams
+) -> tuple[list[np.ndarray], dict | None]:
+    """The masks cut to what the other views back near their outlines (consensus.py), and
+    the round's record (None when the cut is off)."""
     if p.consensus_band_px <= 0:
-        return masks
+        return masks, None
     t0 = time.perf_counter()
-    cut = consensus_cut(views, masks, res.region, p.consensus_band_px, p.consensus_miss_frac,
+    cut = consensus_cut(views, masks, region, p.consensus_band_px, p.consensus_miss_frac,
                         p.consensus_tol_px, p.n_jobs)  # fmt: skip
     cut = [clean(c, open_px=0) if c.any() else c for c in cut]
     removed = [int(np.count_nonzero(m & ~c)) for m, c in zip(masks, cut, strict=True)]
-    res.rounds.append({"round": "consensus", "removed_px_mean": round(float(np.mean(removed)), 1),
-                       "removed_px_max": max(removed),
-                       "wall_s": round(time.perf_counter() - t0, 3)})  # fmt: skip
-    return cut
+    return cut, {"round": "consensus", "removed_px_mean": round(float(np.mean(removed)), 1),
+                 "removed_px_max": max(removed),
+                 "wall_s": round(time.perf_counter() - t0, 3)}  # fmt: skip
 
 
 def shrink_edges(mask: np.ndarray, px: int) -> np.ndarray:
@@ -197,7 +199,8 @@ def segment_video(
         if p.method == "geometric":
             # Not in box mode: on DTU's real photos (49 views, a hemisphere) the cut took
             # the IoU from 0.905 to 0.900 and tripled the time per frame.
-            masks = _consensus(views, masks, res, p)
+            masks, record = _consensus(views, masks, res.region, p)
+            rounds = rounds + [record] if record else rounds
             masks = [shrink_edges(m, p.edge_shrink_px) for m in masks]
         if box is not None and p.method == "box":
             prompt = {"frame": box.frame, "box_px": list(box.box_px), "source": "user"}

@@ -167,6 +167,11 @@ def cut_view(
     return out
 
 
+def allowed_misses(n_voting: int, miss_frac: float) -> int:
+    """Other voting views (all but the pixel's own) that may disagree with a point."""
+    return math.floor(miss_frac * max(n_voting - 1, 0))
+
+
 def consensus_cut_reference(
     views: list[View], masks: list[np.ndarray], region: Region, band_px: int,
     miss_frac: float, tol_px: float,
@@ -176,7 +181,7 @@ def consensus_cut_reference(
     voting = carving_views(masks)
     space = SampleSpace.of(region)
     sdfs = [signed_distance_px(m) for m in masks]
-    max_misses = math.floor(miss_frac * max(len(voting) - 1, 0))
+    max_misses = allowed_misses(len(voting), miss_frac)
     out = []
     for i, (view, mask) in enumerate(zip(views, masks, strict=True)):
         cut = mask.copy()
@@ -205,7 +210,7 @@ def consensus_cut(
         return [m.copy() for m in masks]
     voting = set(carving_views(masks))
     sdfs = [signed_distance_px(m) if j in voting else None for j, m in enumerate(masks)]
-    max_misses = math.floor(miss_frac * max(len(voting) - 1, 0))
+    max_misses = allowed_misses(len(voting), miss_frac)
     space = SampleSpace.of(region)
 
     def work(i: int, _view: View) -> np.ndarray:
