@@ -142,6 +142,7 @@ stages:
         - pipeline/field/model.py
         - pipeline/field/encoding.py
         - pipeline/field/config.py
+        - pipeline/mesh/check.py
         - pipeline/io/field.py
         - pipeline/io/stage_inputs.py
         - pipeline/cameras.py
@@ -312,6 +313,7 @@ stages:
       - stages/partial_mesh.py
       - pipeline/dimensions.py
       - pipeline/field
+      - pipeline/mesh/check.py
       - pipeline/render/compare.py
       - pipeline/hull.py
       - pipeline/cameras.py

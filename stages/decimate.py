@@ -5,8 +5,9 @@
         --out-mesh data/decimated/mesh.ply --out-metrics data/metrics/decimate.json
 
 fast-simplification to ``decimate.target_faces`` (or ``decimate.ratio`` of the
-faces); when a collapse breaks the closed surface the gentler retries of
-pipeline/mesh/decimate.py run, and the metrics name the attempt that was kept.
+faces); when a collapse breaks the closed surface (or folds it through itself) the
+other tries of pipeline/mesh/decimate.py run, and the metrics name the attempt that was
+kept and whether the result is watertight (closed, no crossing faces: open3d's test).
 Vertex colours are carried over from the nearest original vertex.
 """
 
@@ -21,6 +22,7 @@ import numpy as np
 from pipeline.geometry import signed_volume
 from pipeline.io.atomic import write_json
 from pipeline.io.field import read_ply, write_ply
+from pipeline.mesh.check import self_intersecting_pairs
 from pipeline.mesh.decimate import (
     decimate,
     is_closed,
@@ -47,11 +49,13 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     out = decimate(verts, faces, colors, target)
     closed_in = is_closed(verts, faces)
     closed = is_closed(out.vertices_m, out.faces)
+    crossing = len(self_intersecting_pairs(out.vertices_m, out.faces))
     dist = surface_distances_m(out.vertices_m, out.faces, verts, faces)
     metrics = {
         "faces_in": len(faces), "faces_out": len(out.faces), "target_faces": target,
         "vertices_in": len(verts), "vertices_out": len(out.vertices_m),
-        "input_closed": closed_in, "closed": closed, "method": out.method, "agg": out.agg,
+        "input_closed": closed_in, "closed": closed, "self_intersecting_pairs": crossing,
+        "watertight": closed and crossing == 0, "method": out.method, "agg": out.agg,
         "attempts": out.attempts,
         "mean_dist_mm": round(1000 * max(dist["a_to_b"]["mean"], dist["b_to_a"]["mean"]), 4),
         "max_dist_mm": round(1000 * max(dist["a_to_b"]["max"], dist["b_to_a"]["max"]), 4),
@@ -68,7 +72,8 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
         raise
     note = "" if out.method == "fast_simplification" else f" ({out.method})"
     print(f"decimate: {len(faces)} -> {len(out.faces)} faces{note}, closed {closed}, "
-          f"max distance {metrics['max_dist_mm']:.3f} mm", file=sys.stderr)  # fmt: skip
+          f"crossing face pairs {crossing}, max distance {metrics['max_dist_mm']:.3f} mm",
+          file=sys.stderr)  # fmt: skip
 
 
 def cli(argv: list[str] | None = None) -> int:

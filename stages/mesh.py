@@ -63,7 +63,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
                         occupancy=None if occ is None else np.asarray(occ, bool),
                         keep_plane=None if plane is None else np.asarray(plane, float),
                         color=p.color, fixed_dir=np.asarray(p.fixed_dir, float))  # fmt: skip
-    stats = mesh_stats(mesh)
+    stats = mesh_stats(mesh, self_intersection=True)  # open3d's watertight: ~15 s at 450k faces
     if not stats["closed"]:
         raise ReconstructionError(
             "the joint field's mesh is not closed (marching cubes gave non-manifold edges): "
@@ -85,7 +85,8 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
                "mesh_s": round(t_mesh, 2),
                "wall_s": round(time.perf_counter() - t0, 2)}  # fmt: skip
     write_all(outputs, mesh, counts, dims, metrics)
-    print(f"mesh: {stats['faces']} faces, closed {stats['closed']}, upright extents "
+    print(f"mesh: {stats['faces']} faces, closed {stats['closed']}, crossing face pairs "
+          f"{stats['self_intersecting_pairs']}, upright extents "
           f"{dims['upright']['extents_mm']} mm (+- {dims['upright']['sigma_mm']}), "
           f"unobserved {100 * coverage['unobserved_area_frac']:.1f} % of the area",
           file=sys.stderr)  # fmt: skip

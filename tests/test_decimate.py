@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pipeline.errors import ParamsError
-from pipeline.field.analytic import SphereField
+from pipeline.field.analytic import BoxField, SphereField
 from pipeline.field.extract import extract_mesh
 from pipeline.geometry import make_transform, signed_volume
 from pipeline.io.atomic import read_json
@@ -20,6 +20,7 @@ from pipeline.mesh.decimate import (
     is_closed,
     surface_distances_m,
     target_face_count,
+    to_open3d,
 )
 from pipeline.params import DecimateParams, parse_params
 from stages import decimate as decimate_stage
@@ -49,6 +50,22 @@ def test_decimated_sphere_is_closed_on_target_and_keeps_radius(sphere):
     np.testing.assert_array_equal(out.colors[:50], sphere.colors[near])
 
 
+def test_flat_sides_decimate_without_crossing_faces():
+    """A box's flat sides: fast-simplification's collapses there leave faces of one side
+    overlapping each other (at 2000 faces: 1 pair with agg 7, 3 with agg 3, 1 with agg 1;
+    the mesh still closed), so open3d's is_watertight said no. The kept result must pass
+    open3d's own test, and the metrics of every try say what it found."""
+    unit_from_world = make_transform(np.eye(3), [0.0, 0.0, 0.0], 10.0)
+    box = extract_mesh(BoxField(np.array([0.5, 0.25, 0.375]), (0.01, 0.02, 0.0)),
+                       unit_from_world, 96)  # fmt: skip
+    out = decimate(box.vertices_m, box.faces, box.colors, 2000)
+    assert to_open3d(out.vertices_m, out.faces).is_watertight()
+    assert abs(len(out.faces) - 2000) <= 20
+    assert out.attempts[-1]["self_intersecting_pairs"] == 0
+    ext = out.vertices_m.max(0) - out.vertices_m.min(0)
+    np.testing.assert_allclose(ext, [0.1, 0.05, 0.075], atol=box.voxel_m)
+
+
 def test_target_above_input_keeps_mesh(sphere):
     out = decimate(sphere.vertices_m, sphere.faces, sphere.colors, len(sphere.faces) + 1)
     assert out.method == "none" and len(out.faces) == len(sphere.faces)
@@ -69,6 +86,7 @@ def test_stage_writes_mesh_and_metrics(sphere, tmp_path):
     v, f, c = read_ply(outs["mesh"])
     m = read_json(outs["metrics"])
     assert len(f) == m["faces_out"] and abs(len(f) - 1500) <= 15 and m["closed"]
+    assert m["watertight"] and m["self_intersecting_pairs"] == 0
     assert c is not None and m["max_dist_mm"] < sphere.voxel_m * 1000
     np.testing.assert_allclose(m["extents_out_mm"], m["extents_in_mm"], atol=sphere.voxel_m * 1e3)
 

@@ -131,7 +131,7 @@ def test_joint_mesh_is_the_whole_object_in_metres(fan):
     bottom = pts[:, 2] < 1e-4
     assert bottom.sum() > 1000 and (completeness[bottom] < 0.002).mean() > 0.85
     m = read_json(mesh_out["metrics"])
-    assert m["closed"] and colors is not None
+    assert m["closed"] and m["watertight"] and colors is not None
     state, info = read_field(out["field"])
     assert info["reference"] == "upright" and set(info["views_per_video"]) == set(VIDEOS)
     # the object stands on the reference table: the joint field ends there too, and at

@@ -25,7 +25,14 @@ from pipeline.field.bounds import (
     table_planes_unit,
     with_other_tables,
 )
-from pipeline.field.extract import extract_mesh, extraction_grid, mesh_stats, occupied_box
+from pipeline.field.extract import (
+    SampleGrid,
+    extract_mesh,
+    extraction_grid,
+    mesh_stats,
+    occupied_box,
+    surface,
+)
 from pipeline.field.train import train_field
 from pipeline.geometry import (
     invert_similarity,
@@ -34,6 +41,7 @@ from pipeline.geometry import (
     transform_points,
 )
 from pipeline.io.capture import read_ground_truth
+from pipeline.mesh.decimate import to_open3d as to_open3d_mesh
 from pipeline.params import BoundsParams, FieldParams
 from pipeline.render.compare import (
     face_normals,
@@ -84,6 +92,29 @@ def test_box_extents_exact_to_a_voxel():
     centre = (mesh.vertices_m.max(0) + mesh.vertices_m.min(0)) / 2
     np.testing.assert_allclose(centre, [0.02, 0.0, -0.04], atol=mesh.voxel_m / 2)
     assert mesh_stats(mesh, self_intersection=True)["watertight"]
+
+
+def test_values_at_the_level_still_give_a_watertight_mesh():
+    """A rippled sphere whose grid values near the level are squashed to within 1e-6 of
+    a voxel of it, as a trained field's float32 values fall now and then (and a cut
+    plane through grid nodes gives exactly 0): vertices would sit on grid corners.
+    Without the offset (MIN_LEVEL_OFFSET) this gave 238 crossing face pairs, 1103 faces
+    under 1e-6 voxel^2 and a pinched surface; open3d's own is_watertight must say yes."""
+    n = 96
+    grid = SampleGrid(np.full(3, -1.0), 2.0 / (n - 1), (n, n, n))
+    p = grid.points().reshape(n, n, n, 3).astype(np.float64)
+    vol = np.linalg.norm(p - [0.013, 0.021, -0.007], axis=-1) - 0.6
+    vol += 0.3 * grid.step * np.sin(37 * p[..., 0]) * np.cos(29 * p[..., 1])
+    near = np.abs(vol) < 0.2 * grid.step
+    vol[near] = np.sign(vol[near]) * 1e-6 * grid.step * np.random.default_rng(0).random(near.sum())
+    verts, faces = surface(vol.astype(np.float32), grid)
+    mesh = to_open3d_mesh(verts, faces)
+    assert mesh.is_watertight()  # closed, manifold and no crossing faces (open3d)
+    edge1, edge2 = verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]]
+    area = np.linalg.norm(np.cross(edge1, edge2), axis=1) / 2  # [F]
+    assert area.min() > 1e-6 * grid.step**2
+    r = np.linalg.norm(verts - [0.013, 0.021, -0.007], axis=1)  # the sphere kept
+    assert np.abs(r - 0.6).max() < 0.5 * grid.step
 
 
 def test_table_plane_cuts_and_closes_the_mesh():

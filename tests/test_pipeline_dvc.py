@@ -229,7 +229,8 @@ def test_final_mesh_is_complete_metric_and_closed(project, repro):
     assert accuracy.mean() < 0.0015 and completeness.mean() < 0.0015
     bottom = pts[:, 2] < 1e-4  # the face on the table, seen only by the flipped video
     assert (completeness[bottom] < 0.003).mean() > 0.8
-    assert read_json(project / "data/metrics/mesh.json")["closed"]
+    mesh = read_json(project / "data/metrics/mesh.json")
+    assert mesh["closed"] and mesh["watertight"]  # open3d's sense: no crossing faces either
     dims = read_json(project / "data/out/dimensions.json")["upright"]["extents_mm"]
     # the demo box, mm; a quick field bulges a few mm at the extremes, +4 to +6.2 mm over
     # runs (SfM and masks are multi-threaded); a scale error would be proportional
@@ -246,7 +247,7 @@ def test_exports_reload_with_texture(project, repro):
     glb = trimesh.load(out / "mesh.glb", force="mesh", process=False)
     assert glb.visual.kind == "texture" and glb.visual.material.baseColorTexture is not None
     decimated = read_json(project / "data/metrics/decimate.json")
-    assert len(glb.faces) == decimated["faces_out"] and decimated["closed"]
+    assert len(glb.faces) == decimated["faces_out"] and decimated["watertight"]
     lo, hi = glb.bounds
     assert 0.09 < np.max(hi - lo) < 0.13  # metres: the 110 mm box
 

@@ -27,6 +27,7 @@ from skimage.measure import marching_cubes
 
 from pipeline.errors import ReconstructionError
 from pipeline.geometry import decompose_similarity, invert_similarity, transform_points
+from pipeline.mesh.check import self_intersecting_pairs
 
 ColorMethod = Literal["opposite_normal", "fixed_dir"]
 DEFAULT_FIXED_DIR = (0.0, 0.0, -1.0)  # world: looking straight down (board frame, z up)
@@ -36,6 +37,7 @@ PAD_SDF = 1.0  # value outside the sampled box (unit coordinates): "outside"
 # the hull's cells (masks dilated before carving), a voxel-centre test can miss a cell
 # the surface just enters
 HULL_CLIP_MARGIN_CELLS = 1.0
+MIN_LEVEL_OFFSET = 0.01  # of a voxel: grid values kept this far off the level (surface())
 
 
 @dataclass
@@ -159,6 +161,14 @@ def surface(volume: np.ndarray, grid: SampleGrid) -> tuple[np.ndarray, np.ndarra
             "the field has no surface in the object's region (SDF never changes sign): "
             "check masks and cameras, or train longer"
         )
+    # Values at the level (or within a hair of it) put marching-cubes vertices on or
+    # next to grid corners: zero-area slivers and faces from neighbouring cells that
+    # touch, which open3d's self-intersection test reports (the demo's 448k-face mesh:
+    # 116 faces under 1e-6 mm^2, 18 crossing pairs) and which can even pinch the surface
+    # (tested). Keeping every value at least MIN_LEVEL_OFFSET of a voxel off the level
+    # (its sign kept; 0 counts as outside) moves the surface by at most that much.
+    eps = MIN_LEVEL_OFFSET * grid.step
+    volume = np.where(volume >= 0, np.maximum(volume, eps), np.minimum(volume, -eps))
     padded = np.pad(volume, 1, constant_values=PAD_SDF)
     # 'descent' (skimage's default) winds faces counter-clockwise seen from where the
     # values grow: outside for an SDF (tested)
@@ -265,17 +275,18 @@ def mesh_stats(mesh: MeshResult, self_intersection: bool = False) -> dict:
     """Vertex/face counts, closedness and watertightness and extents in mm.
 
     ``closed``: every edge has exactly two faces and every vertex one fan (a closed
-    2-manifold surface, what marching cubes of a clipped field gives). ``watertight``
-    adds open3d's no-self-intersection test only when ``self_intersection`` is set:
-    that test is quadratic-ish (10 s for 60k faces on 2 cores), and marching cubes of
-    a noisy field can produce touching sheets within a voxel that it reports.
+    2-manifold surface, what marching cubes of a clipped field gives). With
+    ``self_intersection``, ``self_intersecting_pairs`` (open3d's test, block by block:
+    pipeline/mesh/check.py; ~15 s for 450k faces) and ``watertight``: closed and none,
+    what open3d's ``is_watertight`` says.
     """
     o3 = mesh.to_open3d()
     lo, hi = mesh.vertices_m.min(0), mesh.vertices_m.max(0)
     closed = bool(o3.is_edge_manifold(allow_boundary_edges=False) and o3.is_vertex_manifold())
-    stats = {"closed": closed}
+    stats: dict = {"closed": closed}
     if self_intersection:
-        stats["watertight"] = closed and not bool(o3.is_self_intersecting())
+        n_pairs = len(self_intersecting_pairs(mesh.vertices_m, mesh.faces))
+        stats.update(self_intersecting_pairs=n_pairs, watertight=closed and n_pairs == 0)
     return {
         "vertices": len(mesh.vertices_m),
         "faces": len(mesh.faces),

@@ -5,8 +5,12 @@ Quadric collapse can pinch the surface (non-manifold edges or vertices) when it 
 aggressive, so the result is checked like ``pipeline/field/extract.py::mesh_stats``
 (every edge on exactly two faces, every vertex one fan) and, when broken, redone
 with a gentler ``agg``; then open3d's clean-up (degenerate / duplicate / non-manifold
-removal) of that result; open3d's own quadric decimation is the last resort. Which
-attempt succeeded is part of the result, so the stage's metrics say so.
+removal) of that result; open3d's own quadric decimation is the last resort. A closed
+result must also have no faces that cross (open3d's self-intersection test, block by
+block: pipeline/mesh/check.py), or the next try runs: a collapse can fold the surface
+through itself where it is flat (the demo's table cut: 2 crossing pairs once), and
+open3d's ``is_watertight`` then says no. When every closed try has some, the one with
+the fewest is kept. Every try is part of the result, so the stage's metrics say which.
 
 Collapse moves vertices to quadric-optimal positions on the surface: nothing is
 rescaled (metres in, metres out); the distance between the surfaces is measured.
@@ -22,6 +26,7 @@ import numpy as np
 import open3d as o3d
 
 from pipeline.errors import ReconstructionError
+from pipeline.mesh.check import self_intersecting_pairs
 
 AGG_SCHEDULE = (7.0, 3.0, 1.0)  # fast-simplification's default first, then gentler
 
@@ -106,33 +111,39 @@ def decimate(
         return Decimated(vertices, faces, colors, "none")
     must_close = is_closed(vertices, faces)
     attempts: list[dict] = []
-    candidates = []
+    candidates: list[tuple] = []  # closed results (any, for an open input), in try order
+
+    def consider(v, f, method: str, agg: float | None, cleanup: bool) -> bool:
+        """Record the try; True when it is closed and no faces cross (stop trying)."""
+        ok = is_closed(v, f)
+        pairs = len(self_intersecting_pairs(v, f)) if ok else None
+        attempts.append({"agg": agg, "faces": len(f), "closed": ok, "cleanup": cleanup,
+                         "self_intersecting_pairs": pairs,
+                         **({"method": method} if method == "open3d" else {})})  # fmt: skip
+        if ok or not must_close:
+            candidates.append((v, f, method, agg, pairs))
+        return not must_close or (ok and pairs == 0)
+
+    done = False
     for agg in AGG_SCHEDULE:
         v, f = _simplify(vertices, faces, target_faces, agg)
-        ok = is_closed(v, f)
-        attempts.append({"agg": agg, "faces": len(f), "closed": ok, "cleanup": False})
-        if ok or not must_close:
-            candidates.append((v, f, "fast_simplification", agg))
+        if done := consider(v, f, "fast_simplification", agg, False):
             break
-        v, f = clean(v, f)
-        ok = is_closed(v, f)
-        attempts.append({"agg": agg, "faces": len(f), "closed": ok, "cleanup": True})
-        if ok:
-            candidates.append((v, f, "fast_simplification+cleanup", agg))
-            break
-    if not candidates:
+        if not is_closed(v, f):
+            v, f = clean(v, f)
+            if done := consider(v, f, "fast_simplification+cleanup", agg, True):
+                break
+    if not done:
         mesh = to_open3d(vertices, faces).simplify_quadric_decimation(target_faces)
-        v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles, np.int64)
-        ok = is_closed(v, f)
-        attempts.append({"agg": None, "faces": len(f), "closed": ok, "cleanup": False,
-                         "method": "open3d"})  # fmt: skip
-        if not ok:
-            raise ReconstructionError(
-                f"decimation to {target_faces} faces breaks the closed surface with every "
-                f"method tried ({attempts}): raise decimate.target_faces (or decimate.ratio)"
-            )
-        candidates.append((v, f, "open3d", None))
-    v, f, method, agg = candidates[0]
+        consider(np.asarray(mesh.vertices), np.asarray(mesh.triangles, np.int64), "open3d",
+                 None, False)  # fmt: skip
+    if not candidates:
+        raise ReconstructionError(
+            f"decimation to {target_faces} faces breaks the closed surface with every "
+            f"method tried ({attempts}): raise decimate.target_faces (or decimate.ratio)"
+        )
+    # the first without crossing faces, else (none was: reported) the one with the fewest
+    v, f, method, agg, _ = min(candidates, key=lambda c: c[4] or 0)
     out_colors = None if colors is None else nearest_colors(vertices, colors, v)
     return Decimated(v, f, out_colors, method, agg, attempts)
 
