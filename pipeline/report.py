@@ -109,12 +109,24 @@ def registration_section(r: dict) -> str:
     return table(["video", *keys, "refined by (deg)", "centre moved (mm)", "warnings"], rows)
 
 
+def mesh_summary(m: dict) -> str:
+    """One line on data/out/mesh.ply: its size, and watertight in open3d's sense."""
+    if "faces" not in m:
+        return ""
+    wt = m.get("watertight")
+    verdict = ("not checked" if wt is None else "yes" if wt else
+               f"no (closed: {_fmt(m.get('closed'))}, crossing face pairs: "
+               f"{_fmt(m.get('self_intersecting_pairs'))})")  # fmt: skip
+    return (f"<p>Full mesh: {_fmt(m.get('faces'))} faces, {_fmt(m.get('vertices'))} vertices; "
+            f"watertight (closed, no faces crossing): {verdict}.</p>")
+
+
 def coverage_section(m: dict) -> str:
     c = m.get("coverage") or {}
     if not c:
-        return "<p>No coverage figures.</p>"
+        return mesh_summary(m) + "<p>No coverage figures.</p>"
     rows = [[k, 100 * v] for k, v in c.get("unobserved_by_direction", {}).items()]
-    return (f"<p>Surface seen by fewer than {c.get('min_views')} frames: "
+    return mesh_summary(m) + (f"<p>Surface seen by fewer than {c.get('min_views')} frames: "
             f"{100 * c.get('unobserved_area_frac', 0):.3f} % of the area (film those sides "
             "again if it is large).</p>" + table(["facing", "unobserved % of area"], rows))
 

@@ -57,7 +57,9 @@ def report_inputs(tmp_path_factory):
         "dimensions": {"units": "mm", "upright": {"extents_mm": [70.0, 50.0, 110.0],
                                                   "sigma_mm": [0.3, 0.3, 0.3],
                                                   "axes": ["length", "width", "height"]}},
-        "mesh_metrics": {"coverage": {"min_views": 2, "unobserved_area_frac": 0.001,
+        "mesh_metrics": {"faces": 447580, "vertices": 223786, "closed": True,
+                         "self_intersecting_pairs": 0, "watertight": True,
+                         "coverage": {"min_views": 2, "unobserved_area_frac": 0.001,
                                       "unobserved_by_direction": {"bottom (-z)": 0.001}}},
         "eval": {"protocol": {"frames": 20, "seed": 0, "candidates": 79},
                  "textured": {"masked": {"mae": 0.06, "rmse": 0.1, "psnr": 19.6,
@@ -75,7 +77,8 @@ def test_report_is_self_contained_and_names_every_section(report_inputs):
     report_stage.main({}, ins, {"report": out})
     page = out.read_text()
     for text in ("Rerender metrics", "Dimensions", "Scale per video", "Registration",
-                 "Coverage", "Mask contact sheets", "colour correlation low", "19.6"):
+                 "Coverage", "Mask contact sheets", "colour correlation low", "19.6",
+                 "447580 faces", "no faces crossing): yes"):
         assert text in page
     assert page.count("data:image/jpeg;base64,") == 2
     # offline: nothing is fetched from elsewhere (no src/href to a URL)
@@ -103,3 +106,13 @@ def test_report_loads_in_headless_chromium_and_shows_the_mesh(report_inputs):
     off = np.abs(shot.astype(int) - BACKGROUND).max(-1) > 40  # [h, w] drawn, not background
     assert 0.03 < off.mean() < 0.9  # the box covers part of the viewer
     assert len(np.unique(shot[off].reshape(-1, 3) // 16, axis=0)) > 20  # textured, not flat
+
+
+def test_mesh_line_says_why_a_mesh_is_not_watertight():
+    from pipeline.report import mesh_summary
+
+    line = mesh_summary({"faces": 100, "vertices": 52, "closed": True,
+                         "self_intersecting_pairs": 3, "watertight": False})  # fmt: skip
+    assert "no (closed: True, crossing face pairs: 3)" in line
+    assert "not checked" in mesh_summary({"faces": 100, "vertices": 52, "closed": True})
+    assert mesh_summary({}) == ""
