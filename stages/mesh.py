@@ -63,7 +63,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
                         occupancy=None if occ is None else np.asarray(occ, bool),
                         keep_plane=None if plane is None else np.asarray(plane, float),
                         color=p.color, fixed_dir=np.asarray(p.fixed_dir, float))  # fmt: skip
-    stats = mesh_stats(mesh, self_intersection=True)  # open3d's watertight: ~15 s at 450k faces
+    stats = mesh_stats(mesh, self_intersection=True)  # open3d's watertight: ~7 s at 450k faces
     if not stats["closed"]:
         raise ReconstructionError(
             "the joint field's mesh is not closed (marching cubes gave non-manifold edges): "

@@ -277,7 +277,7 @@ def mesh_stats(mesh: MeshResult, self_intersection: bool = False) -> dict:
     ``closed``: every edge has exactly two faces and every vertex one fan (a closed
     2-manifold surface, what marching cubes of a clipped field gives). With
     ``self_intersection``, ``self_intersecting_pairs`` (open3d's test, block by block:
-    pipeline/mesh/check.py; ~15 s for 450k faces) and ``watertight``: closed and none,
+    pipeline/mesh/check.py; ~7 s for 450k faces) and ``watertight``: closed and none,
     what open3d's ``is_watertight`` says.
     """
     o3 = mesh.to_open3d()

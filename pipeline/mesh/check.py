@@ -6,7 +6,7 @@ demo's 448k-face mesh on this 2-core machine. ``self_intersecting_pairs`` runs t
 open3d test block by block: the faces are split into spatial blocks (quantiles of the
 face centres), each block takes every face whose bounding box overlaps it, so two faces
 that cross do so inside some block where both are present; open3d's own test runs on
-each block (15 s for the 448k faces). ``self_intersecting_pairs_reference`` is the
+each block (7 s for the 448k faces, alone). ``self_intersecting_pairs_reference`` is the
 one-call open3d test, the slow reference it is tested against.
 """
 
