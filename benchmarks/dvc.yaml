@@ -158,6 +158,7 @@ stages:
         - benchmarks/stages/_bench.py
         - benchmarks/bench_params.py
         - pipeline/field
+        - pipeline/mesh/check.py
         - pipeline/synth
         - pipeline/hull.py
         - pipeline/carve.py
