@@ -26,10 +26,15 @@ def _open3d_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.asarray(mesh.get_self_intersecting_triangles(), np.int64).reshape(-1, 2)
 
 
+def _sorted_unique(pairs: np.ndarray) -> np.ndarray:
+    """Pairs [P, 2] as (i < j) rows, each once, in order."""
+    pairs = np.sort(pairs, 1)
+    return np.unique(pairs, axis=0) if len(pairs) else pairs
+
+
 def self_intersecting_pairs_reference(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Pairs [P, 2] (i < j, sorted) of faces that cross: open3d's test in one call."""
-    pairs = np.sort(_open3d_pairs(vertices, faces), 1)
-    return np.unique(pairs, axis=0) if len(pairs) else pairs
+    return _sorted_unique(_open3d_pairs(vertices, faces))
 
 
 def self_intersecting_pairs(
@@ -60,7 +65,4 @@ def self_intersecting_pairs(
                 used, local = np.unique(f[sel], return_inverse=True)
                 pairs = _open3d_pairs(v[used], local.reshape(-1, 3))
                 found.append(sel[pairs])
-    if not found:
-        return np.zeros((0, 2), np.int64)
-    pairs = np.sort(np.concatenate(found), 1)
-    return np.unique(pairs, axis=0) if len(pairs) else pairs
+    return _sorted_unique(np.concatenate(found)) if found else np.zeros((0, 2), np.int64)

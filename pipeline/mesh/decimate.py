@@ -129,7 +129,7 @@ def decimate(
         v, f = _simplify(vertices, faces, target_faces, agg)
         if done := consider(v, f, "fast_simplification", agg, False):
             break
-        if not is_closed(v, f):
+        if not attempts[-1]["closed"]:  # pinched: open3d's clean-up may mend it
             v, f = clean(v, f)
             if done := consider(v, f, "fast_simplification+cleanup", agg, True):
                 break
