@@ -14,6 +14,7 @@ from pipeline.hull import (
     hull_bounds,
     largest_component,
     project,
+    project_f32,
     render_silhouette,
 )
 
@@ -64,6 +65,24 @@ def test_project_matches_opencv_with_distortion():
     plain = Intrinsics(640, 480, 500.0, 510.0, 320.0, 240.0)
     ref, _ = cv2.projectPoints(pts, rvec, pose[:3, 3], plain.K, plain.dist)
     np.testing.assert_allclose(project(pts, plain, pose)[0], ref.reshape(-1, 2), atol=1e-6)
+
+
+def test_project_f32_matches_project():
+    """The float32 fast path (the consensus cut's) agrees with ``project`` in view, and
+    stays finite behind and beside the camera."""
+    intr = Intrinsics(640, 480, 500.0, 510.0, 320.0, 240.0, k1=-0.1, k2=0.02, p1=1e-3, p2=-1e-3)
+    pose = look_at_cam_from_world(np.array([0.3, 0.1, 0.2]), np.zeros(3), up=np.array([0, 0, 1.0]))
+    pts = np.random.default_rng(1).uniform(-0.05, 0.05, (20000, 3))
+    for k in (intr, Intrinsics(640, 480, 500.0, 510.0, 320.0, 240.0)):
+        uv, depth = project(pts, k, pose)
+        uv32, depth32 = project_f32(pts, k, pose)
+        assert uv32.dtype == np.float32 and uv32.shape == uv.shape
+        np.testing.assert_allclose(uv32, uv, atol=2e-3)
+        np.testing.assert_allclose(depth32, depth, atol=1e-6)
+    centre = np.linalg.inv(pose)[:3, 3]
+    behind = centre + np.array([[0.0, 0.0, 0.0], [1e-9, 0.0, 0.0], [0.5, 0.5, 0.5]])
+    uv32, depth32 = project_f32(np.concatenate([behind, -behind]), intr, pose)
+    assert np.isfinite(uv32).all() and np.isfinite(depth32).all()
 
 
 def test_carve_contains_sphere_and_is_tight(scene):

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from pipeline.hull import VoxelGrid, hull_bounds, project
+from pipeline.hull import VoxelGrid, hull_bounds, project_f32
 from pipeline.mask.propagate import carving_views, parallel_map
 from pipeline.mask.region import Region
 from pipeline.mask.views import View
@@ -113,12 +113,12 @@ def ray_samples(
     pts = origin + (near[ray] + (k + 0.5) * step)[:, None] * dirs[ray]  # [S, 3]
     ijk, inside = space.grid.index_of(pts)
     inside[inside] = space.grown[tuple(ijk[inside].T)]
-    return ray[inside], pts[inside]
+    return ray[inside], pts[inside].astype(np.float32)  # float32: project_f32's input
 
 
 def _misses(points: np.ndarray, view: View, sdf: np.ndarray, tol_px: float) -> np.ndarray:
     """Bool [S]: the points project outside the view's mask by more than ``tol_px``."""
-    uv, depth = project(points, view.intr, view.cam_from_world)
+    uv, depth = project_f32(points, view.intr, view.cam_from_world)
     return (sample_bilinear(sdf, uv) < -tol_px) & (depth > 0)
 
 
