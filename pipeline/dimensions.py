@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from pipeline.cameras import Intrinsics
 from pipeline.geometry import triangle_areas
 
 DIRECTIONS = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0),
@@ -26,11 +27,28 @@ def upright_box(vertices_m: np.ndarray) -> dict:
             "yaw_deg": float(yaw if a >= b else yaw + 90.0), "center": (cx / 1e3, cy / 1e3)}
 
 
-def object_dimensions(vertices_m: np.ndarray, rel_sigma: float, voxel_m: float = 0.0) -> dict:
+def pixel_at_object_m(
+    center_m: np.ndarray, intrinsics: list[Intrinsics], cam_from_world: np.ndarray
+) -> float:
+    """Median over the frames (cam_from_world [C, 4, 4]) of what one pixel spans at the
+    object's centre [3]: its depth over the focal length (0 without a camera in front)."""
+    c = np.asarray(center_m, float)
+    depth = np.einsum("cij,j->ci", cam_from_world[:, :3, :3], c)[:, 2] + cam_from_world[:, 2, 3]
+    focal = np.array([(k.fx + k.fy) / 2 for k in intrinsics], float)
+    ok = depth > 0
+    return float(np.median(depth[ok] / focal[ok])) if ok.any() else 0.0
+
+
+def object_dimensions(
+    vertices_m: np.ndarray, rel_sigma: float, voxel_m: float = 0.0, pixel_m: float = 0.0
+) -> dict:
     """Extents in mm of vertices [V, 3] (reference board frame, z up), two boxes:
     ``upright`` (``upright_box``) and ``oriented``: open3d's minimal oriented box.
-    sigma_mm: the scale's relative sigma times the extent, with half a marching-cubes
-    voxel (the surface's quantisation) in quadrature."""
+    sigma_mm, in quadrature: the scale's relative sigma times the extent, half a
+    marching-cubes voxel (the surface's quantisation), and a pixel at the object for each
+    of the extent's two sides (``pixel_m``, ``pixel_at_object_m``): the silhouettes place
+    a side to about a pixel. Without that term the demo box read 71.43 +- 0.23 mm for
+    its 70 mm (docs/benchmarks.md, "The size's sigma")."""
     v = np.asarray(vertices_m, float)
     box = upright_box(v)
     (cx, cy), length, width, height = box["center"], box["length"], box["width"], box["height"]
@@ -41,7 +59,7 @@ def object_dimensions(vertices_m: np.ndarray, rel_sigma: float, voxel_m: float =
 
     def mm(extents) -> dict:
         e = np.asarray(extents, float)
-        sigma = np.sqrt((e * rel_sigma) ** 2 + (voxel_m / 2) ** 2)
+        sigma = np.sqrt((e * rel_sigma) ** 2 + (voxel_m / 2) ** 2 + 2 * pixel_m**2)
         return {"extents_mm": [round(float(x) * 1e3, 3) for x in e],
                 "sigma_mm": [round(float(s) * 1e3, 3) for s in sigma]}  # fmt: skip
 
@@ -53,6 +71,7 @@ def object_dimensions(vertices_m: np.ndarray, rel_sigma: float, voxel_m: float =
         "oriented": {**mm(oriented), "center_mm": [round(float(c) * 1e3, 3) for c in obb.center],
                      "rotation": np.asarray(obb.R).tolist()},  # fmt: skip
         "scale_rel_sigma": float(rel_sigma),
+        "pixel_mm": round(float(pixel_m) * 1e3, 3),
     }
 
 

@@ -88,7 +88,10 @@ def dimensions_section(d: dict) -> str:
             axes = b.get("axes", ["1", "2", "3"])
             triples = zip(axes, b["extents_mm"], b["sigma_mm"], strict=True)
             rows += [[box, a, e, s] for a, e, s in triples]
-    return table(["box", "axis", "extent mm", "σ mm"], rows)
+    note = ("<p>σ: the scale's, half a marching-cubes voxel and, for each of an extent's two "
+            f"sides, a pixel at the object ({_fmt(d['pixel_mm'])} mm), in quadrature.</p>"
+            if "pixel_mm" in d else "")  # fmt: skip
+    return table(["box", "axis", "extent mm", "σ mm"], rows) + note
 
 
 def scale_section(s: dict) -> str:

@@ -11,7 +11,8 @@ component, closed (checked), vertex colours by the paper's opposite-normal query
 metres in the reference video's board frame. ``coverage.npy``: int32 [V], how many
 frames (all videos, unoccluded, facing) see each vertex, in mesh.ply's vertex order;
 the metrics report the surface seen by fewer than ``mesh.coverage_views`` frames and
-where it faces. ``dimensions.json``: extents in mm with the fused scale's sigma.
+where it faces. ``dimensions.json``: extents in mm with their sigma (the fused scale, half
+a voxel, and a pixel at the object for each side: ``object_dimensions``).
 Only `mesh` params are read, so a resolution sweep reruns this stage and what follows.
 """
 
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.dimensions import coverage_report, object_dimensions
+from pipeline.dimensions import coverage_report, object_dimensions, pixel_at_object_m
 from pipeline.errors import ReconstructionError
 from pipeline.field.extract import extract_mesh, mesh_stats
 from pipeline.field.model import NeuSField
@@ -78,7 +79,9 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     coverage = coverage_report(mesh.vertices_m, mesh.faces, mesh.normals, counts,
                                p.coverage_views)  # fmt: skip
     scale = read_json(Path(inputs["scale"]))
-    dims = object_dimensions(mesh.vertices_m, float(scale["fused_rel_sigma"]), mesh.voxel_m)
+    pixel_m = pixel_at_object_m(mesh.vertices_m.mean(0), intrinsics, cfw)
+    dims = object_dimensions(mesh.vertices_m, float(scale["fused_rel_sigma"]), mesh.voxel_m,
+                             pixel_m)  # fmt: skip
     metrics = {**stats, "resolution": p.resolution, "color": p.color, "reference": reg.reference,
                "n_cameras": len(cfw), "coverage": coverage,
                "dimensions_mm": dims["upright"]["extents_mm"],

@@ -162,6 +162,16 @@ def test_coverage_and_dimensions(fan):
     np.testing.assert_allclose(got, [0.070, 0.050, 0.110], atol=0.012)
     sigma = np.array(dims["upright"]["sigma_mm"]) / 1000
     assert np.all(sigma >= got * 0.002 - 1e-9)  # at least the scale's share
+    # a pixel at the object: the true cameras' depth of the true object's centre over
+    # the focal length of these 320 px frames (half the capture's), median of all frames
+    per_frame = []
+    for v in VIDEOS:
+        g = gt.object_mesh(v).vertices
+        centre = (g.min(0) + g.max(0)) / 2
+        cfw = gt.videos[v].cam_from_world
+        per_frame += list((cfw[:, 2, :3] @ centre + cfw[:, 2, 3]) / (gt.intrinsics.fx / 2))
+    assert dims["pixel_mm"] == pytest.approx(1e3 * np.median(per_frame), rel=0.03)
+    assert np.all(sigma * 1e3 >= np.sqrt(2) * dims["pixel_mm"] - 1e-3)  # one per side
 
 
 def test_dimensions_of_a_turned_box_are_exact():
@@ -174,3 +184,25 @@ def test_dimensions_of_a_turned_box_are_exact():
     np.testing.assert_allclose(d["upright"]["extents_mm"], [70, 50, 110], atol=1e-3)
     np.testing.assert_allclose(sorted(d["oriented"]["extents_mm"]), [50, 70, 110], atol=1e-3)
     np.testing.assert_allclose(d["upright"]["sigma_mm"], [0.7, 0.5, 1.1], atol=1e-3)
+    # a 0.8 mm pixel at the object, one per side, in quadrature with the scale's share
+    d = object_dimensions(corners @ rot.T, rel_sigma=0.01, pixel_m=0.0008)
+    np.testing.assert_allclose(d["upright"]["sigma_mm"],
+                               np.sqrt(np.array([0.7, 0.5, 1.1]) ** 2 + 2 * 0.8**2), atol=1e-3)
+    assert d["pixel_mm"] == 0.8
+
+
+def test_pixel_at_object_is_depth_over_focal():
+    from pipeline.cameras import Intrinsics
+    from pipeline.dimensions import pixel_at_object_m
+    from pipeline.geometry import look_at_cam_from_world
+
+    centre = np.array([0.1, 0.05, 0.04])
+    up = np.array([0.0, 0.0, 1.0])
+    cams = [look_at_cam_from_world(centre + r * np.array([np.cos(a), np.sin(a), 0.5]), centre, up)
+            for r, a in ((0.3, 0.0), (0.4, 1.0), (0.6, 2.0))]  # fmt: skip
+    k = [Intrinsics(640, 480, 500.0, 500.0, 320.0, 240.0)] * 3
+    # depths 0.3, 0.4, 0.6 m * sqrt(1.25): the median camera's, over 500 px
+    got = pixel_at_object_m(centre, k, np.stack(cams))
+    assert got == pytest.approx(0.4 * np.sqrt(1.25) / 500, rel=1e-6)
+    behind = np.stack([np.diag([1.0, 1.0, -1.0, 1.0]) @ c for c in cams])  # turned away
+    assert pixel_at_object_m(centre, k, behind) == 0.0

@@ -56,7 +56,8 @@ def report_inputs(tmp_path_factory):
                         "warnings": ["colour correlation low"]}}},
         "dimensions": {"units": "mm", "upright": {"extents_mm": [70.0, 50.0, 110.0],
                                                   "sigma_mm": [0.3, 0.3, 0.3],
-                                                  "axes": ["length", "width", "height"]}},
+                                                  "axes": ["length", "width", "height"]},
+                       "pixel_mm": 0.74},
         "mesh_metrics": {"faces": 447580, "vertices": 223786, "closed": True,
                          "self_intersecting_pairs": 0, "watertight": True,
                          "coverage": {"min_views": 2, "unobserved_area_frac": 0.001,
@@ -78,7 +79,7 @@ def test_report_is_self_contained_and_names_every_section(report_inputs):
     page = out.read_text()
     for text in ("Rerender metrics", "Dimensions", "Scale per video", "Registration",
                  "Coverage", "Mask contact sheets", "colour correlation low", "19.6",
-                 "447580 faces", "no faces crossing): yes"):
+                 "447580 faces", "no faces crossing): yes", "a pixel at the object (0.74 mm)"):
         assert text in page
     assert page.count("data:image/jpeg;base64,") == 2
     # offline: nothing is fetched from elsewhere (no src/href to a URL)
