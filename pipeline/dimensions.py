@@ -32,8 +32,7 @@ def pixel_at_object_m(
 ) -> float:
     """Median over the frames (cam_from_world [C, 4, 4]) of what one pixel spans at the
     object's centre [3]: its depth over the focal length (0 without a camera in front)."""
-    c = np.asarray(center_m, float)
-    depth = np.einsum("cij,j->ci", cam_from_world[:, :3, :3], c)[:, 2] + cam_from_world[:, 2, 3]
+    depth = cam_from_world[:, 2, :3] @ np.asarray(center_m, float) + cam_from_world[:, 2, 3]
     focal = np.array([(k.fx + k.fy) / 2 for k in intrinsics], float)
     ok = depth > 0
     return float(np.median(depth[ok] / focal[ok])) if ok.any() else 0.0

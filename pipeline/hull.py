@@ -78,21 +78,26 @@ def project(
     cam = pts @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]  # [N, 3]
     depth = cam[:, 2]
     z = np.where(depth > 1e-12, depth, 1e-12)
-    x, y = cam[:, 0] / z, cam[:, 1] / z
-    if intr.has_distortion:
-        r2 = x * x + y * y
-        radial = 1 + r2 * (intr.k1 + r2 * (intr.k2 + r2 * intr.k3))
-        xy2 = 2 * x * y
-        x, y = (x * radial + intr.p1 * xy2 + intr.p2 * (r2 + 2 * x * x),
-                y * radial + intr.p1 * (r2 + 2 * y * y) + intr.p2 * xy2)  # fmt: skip
+    x, y = _distorted(cam[:, 0] / z, cam[:, 1] / z, intr)
     return _finite(np.stack([intr.fx * x + intr.cx, intr.fy * y + intr.cy], 1)), depth
+
+
+def _distorted(x: np.ndarray, y: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's 5-coefficient distortion of normalised coordinates [N] (in their dtype)."""
+    if not intr.has_distortion:
+        return x, y
+    r2 = x * x + y * y
+    radial = 1 + r2 * (intr.k1 + r2 * (intr.k2 + r2 * intr.k3))
+    xy2 = 2 * x * y
+    return (x * radial + intr.p1 * xy2 + intr.p2 * (r2 + 2 * x * x),
+            y * radial + intr.p1 * (r2 + 2 * y * y) + intr.p2 * xy2)  # fmt: skip
 
 
 def project_f32(
     points_world: np.ndarray, intr: Intrinsics, cam_from_world: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """``project`` in float32, coordinates as rows ([3, N] products, no strided columns):
-    ~5x faster on 100k points, within 1e-4 px of it for points in view (the consensus
+    ~5x faster on 100k points, within ~1e-4 px of it for points in view (the consensus
     cut projects every ray sample into every view, 40 x 40 times a video; ``project`` is
     the reference). Depth <= 0 gives meaningless but finite pixels, as there."""
     pts = np.asarray(points_world, np.float32)  # [N, 3]
@@ -102,14 +107,8 @@ def project_f32(
     inv_z = 1.0 / np.maximum(depth, np.float32(1e-12))
     # bounded before the distortion polynomial so that r^6 stays finite in float32; a
     # point that far off the axis (> 89.9 deg) projects far outside any image either way
-    x = np.clip(cam[0] * inv_z, -1e3, 1e3)
-    y = np.clip(cam[1] * inv_z, -1e3, 1e3)
-    if intr.has_distortion:
-        r2 = x * x + y * y
-        radial = 1 + r2 * (intr.k1 + r2 * (intr.k2 + r2 * intr.k3))
-        xy2 = 2 * x * y
-        x, y = (x * radial + intr.p1 * xy2 + intr.p2 * (r2 + 2 * x * x),
-                y * radial + intr.p1 * (r2 + 2 * y * y) + intr.p2 * xy2)  # fmt: skip
+    x, y = _distorted(np.clip(cam[0] * inv_z, -1e3, 1e3), np.clip(cam[1] * inv_z, -1e3, 1e3),
+                      intr)  # fmt: skip
     uv = np.stack([intr.fx * x + intr.cx, intr.fy * y + intr.cy], 1)
     return np.clip(uv, -1e7, 1e7).astype(np.float32, copy=False), depth
 
