@@ -22,10 +22,8 @@ import numpy as np
 from pipeline.geometry import signed_volume
 from pipeline.io.atomic import write_json
 from pipeline.io.field import read_ply, write_ply
-from pipeline.mesh.check import self_intersecting_pairs
 from pipeline.mesh.decimate import (
     decimate,
-    is_closed,
     surface_distances_m,
     target_face_count,
 )
@@ -47,14 +45,12 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     verts, faces, colors = read_ply(inputs["mesh"])
     target = target_face_count(len(faces), cfg.target_faces, cfg.ratio)
     out = decimate(verts, faces, colors, target)
-    closed_in = is_closed(verts, faces)
-    closed = is_closed(out.vertices_m, out.faces)
-    crossing = len(self_intersecting_pairs(out.vertices_m, out.faces))
+    closed, crossing = out.closed, out.self_intersecting_pairs
     dist = surface_distances_m(out.vertices_m, out.faces, verts, faces)
     metrics = {
         "faces_in": len(faces), "faces_out": len(out.faces), "target_faces": target,
         "vertices_in": len(verts), "vertices_out": len(out.vertices_m),
-        "input_closed": closed_in, "closed": closed, "self_intersecting_pairs": crossing,
+        "input_closed": out.input_closed, "closed": closed, "self_intersecting_pairs": crossing,
         "watertight": closed and crossing == 0, "method": out.method, "agg": out.agg,
         "attempts": out.attempts,
         "mean_dist_mm": round(1000 * max(dist["a_to_b"]["mean"], dist["b_to_a"]["mean"]), 4),

@@ -39,6 +39,10 @@ class Decimated:
     method: str  # "none" | "fast_simplification" | "fast_simplification+cleanup" | "open3d"
     agg: float | None = None
     attempts: list[dict] = field(default_factory=list)  # every try: agg, faces, closed
+    # the input's and the kept result's checks (the stage reports them; not redone there)
+    input_closed: bool = False
+    closed: bool = False
+    self_intersecting_pairs: int = 0
 
 
 def target_face_count(n_faces: int, target_faces: int | None, ratio: float | None) -> int:
@@ -108,7 +112,9 @@ def decimate(
     """``target_faces`` faces, closed when the input is (see module doc)."""
     vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
     if target_faces >= len(faces):
-        return Decimated(vertices, faces, colors, "none")
+        closed = is_closed(vertices, faces)
+        return Decimated(vertices, faces, colors, "none", input_closed=closed, closed=closed,
+                         self_intersecting_pairs=len(self_intersecting_pairs(vertices, faces)))
     must_close = is_closed(vertices, faces)
     attempts: list[dict] = []
     candidates: list[tuple] = []  # closed results (any, for an open input), in try order
@@ -121,7 +127,7 @@ def decimate(
                          "self_intersecting_pairs": pairs,
                          **({"method": method} if method == "open3d" else {})})  # fmt: skip
         if ok or not must_close:
-            candidates.append((v, f, method, agg, pairs))
+            candidates.append((v, f, method, agg, pairs, ok))
         return not must_close or (ok and pairs == 0)
 
     done = False
@@ -143,9 +149,11 @@ def decimate(
             f"method tried ({attempts}): raise decimate.target_faces (or decimate.ratio)"
         )
     # the first without crossing faces, else (none was: reported) the one with the fewest
-    v, f, method, agg, _ = min(candidates, key=lambda c: c[4] or 0)
+    v, f, method, agg, pairs, ok = min(candidates, key=lambda c: c[4] or 0)
+    if pairs is None:  # an open result (open input): its crossings were not tested yet
+        pairs = len(self_intersecting_pairs(v, f))
     out_colors = None if colors is None else nearest_colors(vertices, colors, v)
-    return Decimated(v, f, out_colors, method, agg, attempts)
+    return Decimated(v, f, out_colors, method, agg, attempts, must_close, ok, pairs)
 
 
 def surface_distances_m(
