@@ -11,13 +11,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline.cameras import Intrinsics
 from pipeline.carve import carve_coarse_to_fine
+from pipeline.geometry import look_at_cam_from_world
 from pipeline.hull import VoxelGrid
 from pipeline.mask.abstain import photo_consistent
 from pipeline.mask.plane import TableCue
 from pipeline.mask.propagate import MIN_VIEW_FRAC, hull_of, hull_seeds
 from pipeline.mask.region import Region
-from pipeline.mask.views import dilate, scene_centre
+from pipeline.mask.views import View, dilate, scene_centre
 from pipeline.params import MaskParams
 from tests.test_mask_first_region import HEIGHT_M, HIGH, LOW, RADIUS_M, render_with_masks
 
@@ -121,3 +123,54 @@ def test_the_saved_top_is_sure_object_in_the_mid_views(scene):
         assert np.count_nonzero(without.sure & tops[i]) < 0.1 * on_top
         # and nothing of the backdrop
         assert np.count_nonzero(seeds.sure & ~dilate(masks[i] | tops[i], 1)) == 0
+
+
+def fin_views(abstaining: set[int], lit: float = 110.0, shaded: float = 53.0):
+    """36 views around a thin vertical plate (the plane y = 0: the milk carton's sealed
+    fin), every 10 deg from 5 deg; those at y > 0 see its lit face, the others its shaded
+    one. Each image is the colour its view sees there (uniform: only the rule is tested);
+    the ``abstaining`` views lost the plate (smooth pixels outside the mask), the others
+    keep it."""
+    intr = Intrinsics(160, 120, 150.0, 150.0, 79.5, 59.5)
+    views, masks, abstain = [], [], []
+    for k in range(36):
+        a = np.radians(5 + 10 * k)
+        eye = np.array([0.4 * np.cos(a), 0.4 * np.sin(a), 0.15])
+        grey = lit if eye[1] > 0 else shaded
+        image = np.full((120, 160, 3), grey, np.uint8)
+        views.append(View(f"v{k:02d}", image, intr,
+                          look_at_cam_from_world(eye, np.array([0.0, 0.0, 0.105]))))  # fmt: skip
+        masks.append(np.full((120, 160), k not in abstaining))
+        abstain.append(np.full((120, 160), k in abstaining))
+    rng = np.random.default_rng(0)
+    plate = np.stack([rng.uniform(-0.03, 0.03, 50), np.zeros(50), rng.uniform(0.1, 0.11, 50)], 1)
+    return plate, views, masks, abstain
+
+
+def test_a_thin_parts_lit_face_is_checked_against_the_views_on_its_side():
+    """The fin's low views on its lit side (45-135 deg) lose it against the backdrop: 8
+    views keep it with the same colour on that side, the 18 across see the shaded face.
+    All 26 voting, 8 < 26 / 3 would reject it; the views on the abstaining ones' side
+    alone (8 of 8) accept it. Seen from that side in a colour no keeping view shows (the
+    space over a top face), it is still rejected."""
+    lost = set(range(4, 14))
+    plate, views, masks, abstain = fin_views(lost)
+    assert photo_consistent(plate, views, masks, abstain).all()
+    plate, views, masks, abstain = fin_views(lost, lit=130.0)  # the abstaining see 130 too
+    for k in range(36):  # ... but the keeping views on that side see something else
+        if k not in lost and views[k].image[0, 0, 0] == 130:
+            views[k].image[:] = 80
+    assert not photo_consistent(plate, views, masks, abstain).any()
+
+
+def test_views_abstaining_all_round_leave_every_keeping_view_a_vote():
+    """Abstaining views spread all round (every 4th) have no side: all 27 keeping views
+    vote, and the 8 that agree with their colour are fewer than a third of them."""
+    plate, views, masks, abstain = fin_views({k for k in range(36) if k % 4 == 0})
+    agreeing = {1, 2, 3, 5, 6, 7, 9, 10}
+    for k, view in enumerate(views):
+        view.image[:] = 110 if k % 4 == 0 or k in agreeing else 53
+    assert not photo_consistent(plate, views, masks, abstain).any()
+    for k in (11, 13):  # 10 of 27: more than a third
+        views[k].image[:] = 110
+    assert photo_consistent(plate, views, masks, abstain).all()
