@@ -89,7 +89,7 @@ def same_side(centers: np.ndarray, views: list[View], away: np.ndarray) -> np.nd
     """bool [N, V]: the views that may see the face the abstaining ones (``away`` [N, V])
     see of each voxel (centres [N, 3]): those in the half-space of the abstaining views'
     mean direction when these look from one side (SIDE_MIN_R), else all."""
-    eyes = np.stack([-v.cam_from_world[:3, :3].T @ v.cam_from_world[:3, 3] for v in views])
+    eyes = np.stack([v.center for v in views])  # [V, 3]
     to_eye = (eyes[None] - centers[:, None]).astype(np.float32)  # [N, V, 3]
     to_eye /= np.linalg.norm(to_eye, axis=2, keepdims=True).clip(1e-9)
     mean_dir = np.einsum("nvc,nv->nc", to_eye, away.astype(np.float32))  # [N, 3]
