@@ -218,6 +218,32 @@ def test_sphere_bounds_and_march():
     assert cut.wanted.tolist() == [32, 0]  # what the rays wanted, cut or not
 
 
+def test_a_finer_grid_samples_a_thinner_shell():
+    """Why the default preset's grid is 128: around a sharp surface (s = 1000, the band
+    as the trainer sets it) a ray's samples halve from 64, so the same bucket holds about
+    twice the rays; every sample stays within the band of the first surface it meets."""
+    gen = torch.Generator().manual_seed(0)
+    o = torch.nn.functional.normalize(torch.randn(256, 3, generator=gen), dim=1) * 3.0
+    target = 0.5 * torch.rand(256, 3, generator=gen) - 0.25  # |target| < 0.44: all hit
+    d = torch.nn.functional.normalize(target - o, dim=1)
+    per_ray = {}
+    for res in (64, 128):
+        grid = OccupancyGrid(res, None, dilate=0, device="cpu")
+        band = 1.5 * max(0.5 * 3**0.5 * grid.cell, 3.0 / 1000.0)  # train.py's _schedule
+        grid.update(lambda x: x.norm(dim=1) - 0.5, band)
+        s = march(o, d, grid, 256, torch.rand(256, generator=gen))
+        sdf = s.x.norm(dim=1) - 0.5
+        assert sdf.abs().max() < band + 3**0.5 * grid.cell  # the shell, not the inside
+        b = (o * d).sum(1)
+        near = -b - (0.25 - (o.pow(2).sum(1) - b**2)).sqrt()  # [R] entry into the ball
+        assert (s.t > near[s.ray] - band - 3**0.5 * grid.cell).all()  # the first surface
+        assert torch.bincount(s.ray, minlength=256).min() > 0
+        per_ray[res] = s.ray.numel() / 256
+    assert per_ray[128] < 0.6 * per_ray[64], per_ray
+    assert PRESETS["default"].occupancy_resolution == 128
+    assert PRESETS["default"].samples_per_step == PRESETS["quick"].samples_per_step * 4
+
+
 def test_rays_with_distortion_reproject():
     intr = Intrinsics(64, 48, 60.0, 62.0, 31.2, 24.1, k1=-0.12, k2=0.03, p1=1e-3)
     cfw = look_at_cam_from_world(np.array([0.3, -0.2, 0.25]), np.zeros(3))
