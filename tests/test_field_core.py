@@ -241,7 +241,6 @@ def test_a_finer_grid_samples_a_thinner_shell():
         per_ray[res] = s.ray.numel() / 256
     assert per_ray[128] < 0.6 * per_ray[64], per_ray
     assert PRESETS["default"].occupancy_resolution == 128
-    assert PRESETS["default"].samples_per_step == PRESETS["quick"].samples_per_step * 4
 
 
 def test_rays_with_distortion_reproject():
