@@ -229,7 +229,7 @@ def test_a_finer_grid_samples_a_thinner_shell():
     per_ray = {}
     for res in (64, 128):
         grid = OccupancyGrid(res, None, dilate=0, device="cpu")
-        band = 1.5 * max(0.5 * 3**0.5 * grid.cell, 3.0 / 1000.0)  # train.py's _schedule
+        band = grid.surface_band(PRESETS["default"].occupancy_band, 1000.0)  # as in training
         grid.update(lambda x: x.norm(dim=1) - 0.5, band)
         s = march(o, d, grid, 256, torch.rand(256, generator=gen))
         sdf = s.x.norm(dim=1) - 0.5

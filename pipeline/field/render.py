@@ -79,6 +79,12 @@ class OccupancyGrid:
         g = (self.occ if grid is None else grid).reshape(-1)
         return g.index_select(0, self.cell_index(x).view(-1)).view(x.shape[:-1])
 
+    def surface_band(self, factor: float, inv_s: float) -> float:
+        """|sdf| under which a cell counts as near the surface: factor x the larger of the
+        half cell diagonal (a centre can be that far from a surface crossing its cell) and
+        3 / s (where the NeuS density still has weight)."""
+        return factor * max(0.5 * math.sqrt(3.0) * self.cell, 3.0 / inv_s)
+
     @torch.no_grad()
     def update(self, sdf_fn, band: float, chunk: int = 2**16) -> float:
         """occ = base & (|sdf(centre)| < band), interior = base & (sdf < -band).

@@ -209,8 +209,7 @@ class _Trainer:
             self.pose_opt.param_groups[0]["lr"] = cfg.pose_refine_lr * f
         if step >= cfg.occupancy_warmup_steps and step % cfg.occupancy_update_every == 0:
             inv_s = float(self.model.inv_s().detach())
-            band = cfg.occupancy_band * max(0.5 * math.sqrt(3.0) * self.grid.cell, 3.0 / inv_s)
-            self.grid.update(self.model.sdf, band)
+            self.grid.update(self.model.sdf, self.grid.surface_band(cfg.occupancy_band, inv_s))
 
     def _rays(self) -> dict[str, torch.Tensor]:
         cfg = self.cfg
