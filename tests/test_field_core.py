@@ -219,9 +219,9 @@ def test_sphere_bounds_and_march():
 
 
 def test_a_finer_grid_samples_a_thinner_shell():
-    """Why the default preset's grid is 128: around a sharp surface (s = 1000, the band
-    as the trainer sets it) a ray's samples halve from 64, so the same bucket holds about
-    twice the rays; every sample stays within the band of the first surface it meets."""
+    """Around a sharp surface (s = 1000, the band as the trainer sets it) a ray's samples
+    halve from a grid of 64 to 128, so the same bucket holds about twice the rays; every
+    sample stays within the band of the first surface it meets."""
     gen = torch.Generator().manual_seed(0)
     o = torch.nn.functional.normalize(torch.randn(256, 3, generator=gen), dim=1) * 3.0
     target = 0.5 * torch.rand(256, 3, generator=gen) - 0.25  # |target| < 0.44: all hit
@@ -240,7 +240,6 @@ def test_a_finer_grid_samples_a_thinner_shell():
         assert torch.bincount(s.ray, minlength=256).min() > 0
         per_ray[res] = s.ray.numel() / 256
     assert per_ray[128] < 0.6 * per_ray[64], per_ray
-    assert PRESETS["default"].occupancy_resolution == 128
 
 
 def test_rays_with_distortion_reproject():

@@ -135,13 +135,11 @@ PRESETS: dict[str, FieldConfig] = {
         background_rays="always", fg_fraction=0.75, band_fraction=0.8,  # see background_rays
         log_every=20,
     ),  # fmt: skip
-    # CPU: DTU at 800x600 in <= 20 min on 2 cores. Occupancy 128: the sampled shell
-    # around the surface is half as thick, so the same bucket holds ~2x the rays (demo
-    # box ~2450 -> ~5100 a step) at the same time; measured on fixed inputs against 64:
-    # DTU 37 held out 14.51 -> 14.84 dB (training 19.0 -> 20.6 dB), the milk carton's
-    # joint field Chamfer 0.41 -> 0.36 mm (extents +2.5/+1.9 -> +0.7/+0.9 %), the demo
-    # box 0.159 -> 0.167 mm (+3.5/+2.7 -> +2.2/+2.5 %) (docs/benchmarks.md)
-    "default": FieldConfig(inv_s_ramp=0.7, occupancy_resolution=128),
+    # CPU: DTU at 800x600 in <= 20 min on 2 cores. The occupancy grid stays at 64: at 128
+    # the bucket holds ~2x the rays (DTU held out +0.33 dB), but two fresh demos grew
+    # 2-4 mm bumps on the box's sides (width +5.4 / +9.9 %): space near the surface between
+    # the finer cells' centres goes unsampled (docs/benchmarks.md, twenty-second session)
+    "default": FieldConfig(inv_s_ramp=0.7),
     # NeuS2-like on a GPU
     "gpu": FieldConfig(
         steps=20000, lr_warmup_steps=500, n_levels=16, log2_table_size=19,
