@@ -137,8 +137,8 @@ PRESETS: dict[str, FieldConfig] = {
     ),  # fmt: skip
     # CPU: DTU at 800x600 in <= 20 min on 2 cores. The occupancy grid stays at 64: at 128
     # the bucket holds ~2x the rays (DTU held out +0.33 dB), but two fresh demos grew
-    # 2-4 mm bumps on the box's sides (width +5.4 / +9.9 %): space near the surface between
-    # the finer cells' centres goes unsampled (docs/benchmarks.md, twenty-second session)
+    # 2-4 mm bumps on the box's sides (width +5.4 / +9.9 %), probably because blobs between
+    # the finer cells' centres go unsampled (docs/benchmarks.md, twenty-second session)
     "default": FieldConfig(inv_s_ramp=0.7),
     # NeuS2-like on a GPU
     "gpu": FieldConfig(
