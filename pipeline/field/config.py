@@ -136,9 +136,11 @@ PRESETS: dict[str, FieldConfig] = {
         log_every=20,
     ),  # fmt: skip
     # CPU: DTU at 800x600 in <= 20 min on 2 cores. The occupancy grid stays at 64: at 128
-    # the bucket holds ~2x the rays (DTU held out +0.33 dB), but two fresh demos grew
-    # 2-4 mm bumps on the box's sides (width +5.4 / +9.9 %), probably because blobs between
-    # the finer cells' centres go unsampled (docs/benchmarks.md, twenty-second session)
+    # the bucket holds ~2x the rays (DTU held out +0.33 dB), but three fresh demos grew
+    # 2-4 mm bumps on the box's sides (width +5.4 / +9.9 / +7.3 %). One measured: a fin
+    # 1-2.3 mm outside a side, in sampled cells (not hidden between the centres: a jittered
+    # occupancy test added 0.01 % cells), background in 22 of 79 masks, while the cut
+    # left the band rays 0.6 % of a late step (docs/benchmarks.md, twenty-third session)
     "default": FieldConfig(inv_s_ramp=0.7),
     # NeuS2-like on a GPU
     "gpu": FieldConfig(
