@@ -140,6 +140,7 @@ mesh:
   color: opposite_normal   # opposite_normal (paper) | fixed_dir
   fixed_dir: [0.0, 0.0, -1.0]
   coverage_views: 2        # seen by fewer frames: reported as unobserved surface
+  clip_to_sampled: true    # cut at the cells the field trained in (outside: never trained)
   device: auto
 
 # The mesh for export: fast-simplification, kept closed (gentler retries if needed) and metric.

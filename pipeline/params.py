@@ -308,6 +308,10 @@ class MeshParams(Section):
     fixed_dir: tuple[float, float, float] = (0.0, 0.0, -1.0)
     coverage_views: int = Field(2, ge=1, description="vertices seen by fewer frames than this "
                                 "count as unobserved in the report (recapture hint)")  # fmt: skip
+    clip_to_sampled: bool = Field(
+        True, description="cut the surface at the faces of the cells the joint field's "
+        "training sampled (its occupancy grid's base): outside them it is never trained"
+    )
     device: Literal["auto", "cpu", "cuda"] = "auto"
 
 

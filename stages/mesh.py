@@ -28,6 +28,7 @@ from pipeline.dimensions import coverage_report, object_dimensions, pixel_at_obj
 from pipeline.errors import ReconstructionError
 from pipeline.field.extract import extract_mesh, mesh_stats
 from pipeline.field.model import NeuSField
+from pipeline.field.render import OccupancyGrid
 from pipeline.io.atomic import atomic_file, read_json, write_json
 from pipeline.io.fanin import read_registration
 from pipeline.io.field import read_field, write_ply
@@ -63,7 +64,8 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     mesh = extract_mesh(model, np.asarray(info["unit_from_world"], float), p.resolution,
                         occupancy=None if occ is None else np.asarray(occ, bool),
                         keep_plane=None if plane is None else np.asarray(plane, float),
-                        color=p.color, fixed_dir=np.asarray(p.fixed_dir, float))  # fmt: skip
+                        color=p.color, fixed_dir=np.asarray(p.fixed_dir, float),
+                        sampled=sampled_cells(state) if p.clip_to_sampled else None)  # fmt: skip
     stats = mesh_stats(mesh, self_intersection=True)  # open3d's watertight: ~7 s at 450k faces
     if not stats["closed"]:
         raise ReconstructionError(
@@ -82,7 +84,8 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     pixel_m = pixel_at_object_m(mesh.vertices_m.mean(0), intrinsics, cfw)
     dims = object_dimensions(mesh.vertices_m, float(scale["fused_rel_sigma"]), mesh.voxel_m,
                              pixel_m)  # fmt: skip
-    metrics = {**stats, "resolution": p.resolution, "color": p.color, "reference": reg.reference,
+    metrics = {**stats, "resolution": p.resolution, "color": p.color,
+               "clip_to_sampled": p.clip_to_sampled, "reference": reg.reference,
                "n_cameras": len(cfw), "coverage": coverage,
                "dimensions_mm": dims["upright"]["extents_mm"],
                "mesh_s": round(t_mesh, 2),
@@ -93,6 +96,17 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
           f"{dims['upright']['extents_mm']} mm (+- {dims['upright']['sigma_mm']}), "
           f"unobserved {100 * coverage['unobserved_area_frac']:.1f} % of the area",
           file=sys.stderr)  # fmt: skip
+
+
+def sampled_cells(state: dict) -> np.ndarray | None:
+    """bool [R, R, R]: the cells the field's training sampled (its occupancy grid's base:
+    the initial occupancy, dilated as the trainer dilates it), or None without one."""
+    occ, cfg = state.get("occupancy"), state["config"]
+    if occ is None:
+        return None
+    grid = OccupancyGrid(int(cfg["occupancy_resolution"]), np.asarray(occ, bool),
+                         int(cfg["occupancy_dilate"]), "cpu")  # fmt: skip
+    return grid.base.numpy()
 
 
 def write_all(outputs: dict[str, Path], mesh, counts: np.ndarray, dims: dict, metrics: dict):

@@ -237,6 +237,32 @@ def test_hull_clip_cuts_a_fin_outside_the_hull_and_closes_the_mesh():
     assert mesh_stats(clipped)["closed"] and clipped.n_components == 1
 
 
+def test_mesh_is_cut_at_the_faces_of_the_sampled_cells():
+    # a field solid past the cells training sampled (as a sheet grew outside the demo's
+    # grid): the mesh ends a quarter cell past those cells' faces, closed
+    from stages.mesh import sampled_cells
+
+    c = 32  # cell i spans [-1 + i / 16, -1 + (i + 1) / 16]: cells 8..23 span [-0.5, 0.5]
+    centres = -1 + (np.arange(c) + 0.5) * 2 / c
+    inner = np.abs(centres) < 0.5
+    sampled = inner[:, None, None] & inner[None, :, None] & inner[None, None, :]
+    big = BoxField([0.7, 0.3, 0.3])  # sticks out of the sampled cube along x only
+    mesh = extract_mesh(big, UNIT_FROM_WORLD, 96, sampled=sampled)
+    p = transform_points(UNIT_FROM_WORLD, mesh.vertices_m)
+    step = 1.4 / 95  # the extraction grid's spacing over the field's box
+    cut = 0.5 + 0.25 * 2 / c
+    assert abs(p[:, 0].max() - cut) < step / 2 and abs(p[:, 0].min() + cut) < step / 2
+    assert abs(np.abs(p[:, 1]).max() - 0.3) < step  # inside the cells: untouched
+    assert mesh_stats(mesh)["closed"] and mesh.n_components == 1
+    # the stage's cells are the trainer's: the initial occupancy dilated as it dilates it
+    occ = np.zeros((16, 16, 16), bool)
+    occ[5, 6, 7] = True
+    cells = sampled_cells({"occupancy": occ, "config": {"occupancy_resolution": 16,
+                                                       "occupancy_dilate": 1}})  # fmt: skip
+    assert cells.sum() == 27 and cells[4:7, 5:8, 6:9].all()
+    assert sampled_cells({"occupancy": None, "config": {}}) is None
+
+
 def test_extraction_grid_covers_occupied_box():
     occ = np.zeros((16, 16, 16), bool)
     occ[4:9, 2:14, 7] = True

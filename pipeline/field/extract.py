@@ -138,10 +138,11 @@ def sample_sdf(
     return out.reshape(grid.shape)
 
 
-def hull_distance(hull: np.ndarray, grid: SampleGrid) -> np.ndarray:
+def hull_distance(hull: np.ndarray, grid: SampleGrid,
+                  margin_cells: float = HULL_CLIP_MARGIN_CELLS) -> np.ndarray:  # fmt: skip
     """Signed distance [nx, ny, nz] (unit coordinates, > 0 outside) from the grid's points
     to a bool [C, C, C] hull over the unit cube (cell centres ``-1 + (i + 0.5) 2 / C``),
-    less ``HULL_CLIP_MARGIN_CELLS``; outside the cube's cells counts as outside."""
+    less ``margin_cells`` cells; outside the cube's cells counts as outside."""
     cell = 2.0 / np.array(hull.shape)
     pad = np.pad(hull, 1)  # the cube's outside is outside the hull
     dist = ndimage.distance_transform_edt(~pad, sampling=cell) - ndimage.distance_transform_edt(
@@ -151,7 +152,7 @@ def hull_distance(hull: np.ndarray, grid: SampleGrid) -> np.ndarray:
             for a, n in enumerate(grid.shape)]  # fmt: skip  # index in the padded grid
     ii, jj, kk = np.meshgrid(*axes, indexing="ij")
     out = ndimage.map_coordinates(dist.astype(np.float32), [ii, jj, kk], order=1, mode="nearest")
-    return out - HULL_CLIP_MARGIN_CELLS * float(cell.max())
+    return out - margin_cells * float(cell.max())
 
 
 def surface(volume: np.ndarray, grid: SampleGrid) -> tuple[np.ndarray, np.ndarray]:
@@ -236,6 +237,7 @@ def extract_mesh(
     keep_largest: bool = True,
     keep_plane: np.ndarray | None = None,
     hull: np.ndarray | None = None,
+    sampled: np.ndarray | None = None,
 ) -> MeshResult:
     """The field's surface in world coordinates with vertex colours (see module doc).
 
@@ -244,12 +246,21 @@ def extract_mesh(
     straight down); ``keep_plane``: unit-coordinate half-spaces [K, 4] the mesh is cut to
     and closed at (ObjectBounds.keep_plane_unit: the tables); ``hull``: bool [C, C, C]
     over the unit cube (ObjectBounds.hull_unit), the surface is cut to it (one cell of
-    margin) and closed there: what the masks contradict is not the object.
+    margin) and closed there: what the masks contradict is not the object; ``sampled``:
+    bool [C, C, C] over the unit cube, the cells training sampled (OccupancyGrid.base),
+    the surface is cut a quarter cell outside their faces and closed there: the field is
+    never trained outside them, as outside the unit sphere (a sheet grown there stood
+    2 mm out of the demo box).
     """
     grid = extraction_grid(resolution, occupancy)
     volume = sample_sdf(model, grid, keep_plane=keep_plane)
     if hull is not None and np.any(hull):  # (an empty hull: nothing to cut to, none kept)
         volume = np.maximum(volume, hull_distance(np.asarray(hull, bool), grid))
+    if sampled is not None and np.any(sampled):
+        # hull_distance is +-1 cell at the centres beside a face, so a margin of half a
+        # cell puts the cut a quarter cell past the faces (measured on the demo; no margin
+        # cuts at the faces)
+        volume = np.maximum(volume, hull_distance(np.asarray(sampled, bool), grid, 0.5))
     verts, faces = surface(volume, grid)
     n_comp = 1
     if keep_largest:
