@@ -309,8 +309,9 @@ class MeshParams(Section):
     coverage_views: int = Field(2, ge=1, description="vertices seen by fewer frames than this "
                                 "count as unobserved in the report (recapture hint)")  # fmt: skip
     clip_to_sampled: bool = Field(
-        True, description="cut the surface at the faces of the cells the joint field's "
-        "training sampled (its occupancy grid's base): outside them it is never trained"
+        True, description="cut the surface a quarter cell past the faces of the cells the "
+        "joint field's training sampled (its occupancy grid's base): outside them it is "
+        "never trained"
     )
     device: Literal["auto", "cpu", "cuda"] = "auto"
 

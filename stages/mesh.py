@@ -61,11 +61,12 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     state, info = read_field(Path(inputs["field"]))
     model = NeuSField.from_state(state).to(pick_device(p.device)).eval()
     occ, plane = state.get("occupancy"), state.get("keep_plane_unit")
+    sampled = OccupancyGrid.sampled_cells(state) if p.clip_to_sampled else None
     mesh = extract_mesh(model, np.asarray(info["unit_from_world"], float), p.resolution,
                         occupancy=None if occ is None else np.asarray(occ, bool),
                         keep_plane=None if plane is None else np.asarray(plane, float),
                         color=p.color, fixed_dir=np.asarray(p.fixed_dir, float),
-                        sampled=sampled_cells(state) if p.clip_to_sampled else None)  # fmt: skip
+                        sampled=sampled)  # fmt: skip
     stats = mesh_stats(mesh, self_intersection=True)  # open3d's watertight: ~7 s at 450k faces
     if not stats["closed"]:
         raise ReconstructionError(
@@ -96,17 +97,6 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
           f"{dims['upright']['extents_mm']} mm (+- {dims['upright']['sigma_mm']}), "
           f"unobserved {100 * coverage['unobserved_area_frac']:.1f} % of the area",
           file=sys.stderr)  # fmt: skip
-
-
-def sampled_cells(state: dict) -> np.ndarray | None:
-    """bool [R, R, R]: the cells the field's training sampled (its occupancy grid's base:
-    the initial occupancy, dilated as the trainer dilates it), or None without one."""
-    occ, cfg = state.get("occupancy"), state["config"]
-    if occ is None:
-        return None
-    grid = OccupancyGrid(int(cfg["occupancy_resolution"]), np.asarray(occ, bool),
-                         int(cfg["occupancy_dilate"]), "cpu")  # fmt: skip
-    return grid.base.numpy()
 
 
 def write_all(outputs: dict[str, Path], mesh, counts: np.ndarray, dims: dict, metrics: dict):

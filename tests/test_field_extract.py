@@ -33,6 +33,7 @@ from pipeline.field.extract import (
     occupied_box,
     surface,
 )
+from pipeline.field.render import OccupancyGrid
 from pipeline.field.train import train_field
 from pipeline.geometry import (
     invert_similarity,
@@ -237,10 +238,9 @@ def test_hull_clip_cuts_a_fin_outside_the_hull_and_closes_the_mesh():
     assert mesh_stats(clipped)["closed"] and clipped.n_components == 1
 
 
-def test_mesh_is_cut_at_the_faces_of_the_sampled_cells():
+def test_mesh_is_cut_a_quarter_cell_past_the_sampled_cells():
     # a field solid past the cells training sampled (as a sheet grew outside the demo's
     # grid): the mesh ends a quarter cell past those cells' faces, closed
-    from stages.mesh import sampled_cells
 
     c = 32  # cell i spans [-1 + i / 16, -1 + (i + 1) / 16]: cells 8..23 span [-0.5, 0.5]
     centres = -1 + (np.arange(c) + 0.5) * 2 / c
@@ -257,10 +257,10 @@ def test_mesh_is_cut_at_the_faces_of_the_sampled_cells():
     # the stage's cells are the trainer's: the initial occupancy dilated as it dilates it
     occ = np.zeros((16, 16, 16), bool)
     occ[5, 6, 7] = True
-    cells = sampled_cells({"occupancy": occ, "config": {"occupancy_resolution": 16,
+    cells = OccupancyGrid.sampled_cells({"occupancy": occ, "config": {"occupancy_resolution": 16,
                                                        "occupancy_dilate": 1}})  # fmt: skip
     assert cells.sum() == 27 and cells[4:7, 5:8, 6:9].all()
-    assert sampled_cells({"occupancy": None, "config": {}}) is None
+    assert OccupancyGrid.sampled_cells({"occupancy": None, "config": {}}) is None
 
 
 def test_extraction_grid_covers_occupied_box():

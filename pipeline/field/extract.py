@@ -142,7 +142,9 @@ def hull_distance(hull: np.ndarray, grid: SampleGrid,
                   margin_cells: float = HULL_CLIP_MARGIN_CELLS) -> np.ndarray:  # fmt: skip
     """Signed distance [nx, ny, nz] (unit coordinates, > 0 outside) from the grid's points
     to a bool [C, C, C] hull over the unit cube (cell centres ``-1 + (i + 0.5) 2 / C``),
-    less ``margin_cells`` cells; outside the cube's cells counts as outside."""
+    less ``margin_cells`` cells; outside the cube's cells counts as outside. Between the
+    centres beside a face it runs linearly from -1 to +1 cell, so a margin up to one cell
+    puts the zero level ``margin_cells / 2`` cells past the hull cells' faces."""
     cell = 2.0 / np.array(hull.shape)
     pad = np.pad(hull, 1)  # the cube's outside is outside the hull
     dist = ndimage.distance_transform_edt(~pad, sampling=cell) - ndimage.distance_transform_edt(
@@ -245,8 +247,8 @@ def extract_mesh(
     mesh; ``fixed_dir``: world view direction for ``color="fixed_dir"`` (default
     straight down); ``keep_plane``: unit-coordinate half-spaces [K, 4] the mesh is cut to
     and closed at (ObjectBounds.keep_plane_unit: the tables); ``hull``: bool [C, C, C]
-    over the unit cube (ObjectBounds.hull_unit), the surface is cut to it (one cell of
-    margin) and closed there: what the masks contradict is not the object; ``sampled``:
+    over the unit cube (ObjectBounds.hull_unit), the surface is cut half a cell past its
+    cells' faces and closed there: what the masks contradict is not the object; ``sampled``:
     bool [C, C, C] over the unit cube, the cells training sampled (OccupancyGrid.base),
     the surface is cut a quarter cell outside their faces and closed there: the field is
     never trained outside them, as outside the unit sphere (a sheet grown there stood

@@ -41,17 +41,32 @@ class OccupancyGrid:
     def __init__(self, resolution: int, init: np.ndarray | None, dilate: int, device):
         self.res = resolution
         self.device = torch.device(device)
-        if init is None:
-            base = torch.ones((resolution,) * 3, dtype=torch.bool)
-        else:
-            base = resample_occupancy(torch.from_numpy(np.asarray(init, bool)), resolution)
-            if dilate > 0:
-                k = 2 * dilate + 1
-                base = F.max_pool3d(base[None, None].float(), k, 1, dilate)[0, 0] > 0
-        self.base = base.to(self.device)
+        self.base = self.base_cells(resolution, init, dilate).to(self.device)
         self.occ = self.base.clone()
         self.interior = torch.zeros_like(self.base)
         self._refresh()
+
+    @staticmethod
+    def base_cells(resolution: int, init: np.ndarray | None, dilate: int) -> torch.Tensor:
+        """bool [R, R, R] on the CPU: the only cells training ever samples, ``init``
+        resampled to ``resolution`` and dilated by ``dilate`` cells (all cells without it)."""
+        if init is None:
+            return torch.ones((resolution,) * 3, dtype=torch.bool)
+        base = resample_occupancy(torch.from_numpy(np.asarray(init, bool)), resolution)
+        if dilate > 0:
+            k = 2 * dilate + 1
+            base = F.max_pool3d(base[None, None].float(), k, 1, dilate)[0, 0] > 0
+        return base
+
+    @classmethod
+    def sampled_cells(cls, state: dict) -> np.ndarray | None:
+        """bool [R, R, R]: the cells a trained field's training sampled (the grid's base,
+        rebuilt from the state's initial occupancy and config), or None without one."""
+        occ, cfg = state.get("occupancy"), state["config"]
+        if occ is None:
+            return None
+        return cls.base_cells(int(cfg["occupancy_resolution"]), np.asarray(occ, bool),
+                              int(cfg["occupancy_dilate"])).numpy()  # fmt: skip
 
     def _refresh(self) -> None:
         """One uint8 code per cell (OCC | INTERIOR | BASE bits): one lookup per sample."""
