@@ -1,4 +1,4 @@
-# NeuralMeshing parameters. Every section is validated (pipeline/params.py):
+# NeuralMeshing parameters. Every section is validated (pipeline/params/):
 # an unknown key or a wrong type stops the stage with an error naming the key.
 # Units: metres (_m), pixels (_px), degrees (_deg), seconds (_s).
 
@@ -51,7 +51,7 @@ marker:
   min_views_per_corner: 3
   bootstrap: 200
   outlier_mad: 4.0
-  systematic_rel_sigma: 2.0e-4   # added to the measured scale sigma (see params.py)
+  systematic_rel_sigma: 2.0e-4   # added to the measured scale sigma (see pipeline/params/capture.py)
   seed: 0
 
 # Object masks per frame (pipeline/mask). geometric: from the SfM points standing on the

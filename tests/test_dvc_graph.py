@@ -17,8 +17,14 @@ from tests._shared import REPO
 STAGES = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
 # Plumbing that never changes a result: errors, atomic writes, argument parsing, and the
 # params models (the values a stage reads are tracked through its `params:` keys).
-PLUMBING = {"pipeline/errors.py", "pipeline/io/atomic.py", "pipeline/params.py",
+# (a name ending in "/" is a package: all of its files)
+PLUMBING = {"pipeline/errors.py", "pipeline/io/atomic.py", "pipeline/params/",
             "stages/_common.py"}  # fmt: skip
+
+
+def _plumbing(path: Path) -> bool:
+    rel = str(path.relative_to(REPO))
+    return any(rel == p or (p.endswith("/") and rel.startswith(p)) for p in PLUMBING)
 
 
 PACKAGES = ("pipeline", "stages")  # the project's code of the main dvc.yaml
@@ -58,7 +64,7 @@ def project_files(module: str, roots: tuple[str, ...] = PACKAGES) -> set[Path]:
         parts = name.split(".")
         todo += [".".join(parts[:i]) for i in range(1, len(parts))]  # parent packages run too
         todo += sorted(_imports(path))
-    return {p for p in seen if str(p.relative_to(REPO)) not in PLUMBING and not _inert(p)}
+    return {p for p in seen if not _plumbing(p) and not _inert(p)}
 
 
 def _inert(path: Path) -> bool:

@@ -1,8 +1,8 @@
 """Resolved neural-field settings: a preset with the user's overrides applied.
 
-``FieldParams`` (pipeline/params.py) holds a preset name plus optional overrides
+``FieldParams`` (pipeline/params/field.py) holds a preset name plus optional overrides
 (None = the preset's value); ``resolve_preset`` turns it into a ``FieldConfig``
-whose every value is concrete. No torch import here: params.py may use it.
+whose every value is concrete. No torch import here: pipeline/params may use it.
 """
 
 from __future__ import annotations
