@@ -241,7 +241,6 @@ def test_hull_clip_cuts_a_fin_outside_the_hull_and_closes_the_mesh():
 def test_mesh_is_cut_a_quarter_cell_past_the_sampled_cells():
     # a field solid past the cells training sampled (as a sheet grew outside the demo's
     # grid): the mesh ends a quarter cell past those cells' faces, closed
-
     c = 32  # cell i spans [-1 + i / 16, -1 + (i + 1) / 16]: cells 8..23 span [-0.5, 0.5]
     centres = -1 + (np.arange(c) + 0.5) * 2 / c
     inner = np.abs(centres) < 0.5
@@ -257,8 +256,8 @@ def test_mesh_is_cut_a_quarter_cell_past_the_sampled_cells():
     # the stage's cells are the trainer's: the initial occupancy dilated as it dilates it
     occ = np.zeros((16, 16, 16), bool)
     occ[5, 6, 7] = True
-    cells = OccupancyGrid.sampled_cells({"occupancy": occ, "config": {"occupancy_resolution": 16,
-                                                       "occupancy_dilate": 1}})  # fmt: skip
+    config = {"occupancy_resolution": 16, "occupancy_dilate": 1}
+    cells = OccupancyGrid.sampled_cells({"occupancy": occ, "config": config})
     assert cells.sum() == 27 and cells[4:7, 5:8, 6:9].all()
     assert OccupancyGrid.sampled_cells({"occupancy": None, "config": {}}) is None
 
