@@ -37,6 +37,7 @@ stages:
         - data/frames/${key}
         - stages/sfm.py
         - pipeline/sfm.py
+        - pipeline/io/sfm_workspace.py
         - pipeline/cameras.py
         - pipeline/geometry.py
         - pipeline/io/cameras.py
@@ -64,6 +65,7 @@ stages:
         - data/sfm/${key}
         - stages/marker.py
         - pipeline/marker.py
+        - pipeline/marker_pnp.py
         - pipeline/triangulation.py
         - pipeline/board.py
         - pipeline/cameras.py
@@ -107,9 +109,9 @@ stages:
         - pipeline/field/views.py
         - pipeline/field/hull_init.py
         - pipeline/hull.py
+        - pipeline/projection.py
         - pipeline/cameras.py
         - pipeline/geometry.py
-        - pipeline/synth
         - pipeline/io/field.py
         - pipeline/io/masks.py
         - pipeline/io/stage_inputs.py
@@ -173,11 +175,11 @@ stages:
         - pipeline/carve.py
         - pipeline/mask
         - pipeline/hull.py
+        - pipeline/projection.py
         - pipeline/io/masks.py
         - pipeline/io/stage_inputs.py
         - pipeline/cameras.py
         - pipeline/geometry.py
-        - pipeline/synth
       params:
         - mask
         - videos.${key}.mask_box
@@ -227,12 +229,11 @@ stages:
       - stages/register.py
       - pipeline/register
       - pipeline/scale.py
-      - pipeline/hull.py
+      - pipeline/projection.py
       - pipeline/field/views.py
       - pipeline/io/views.py
       - pipeline/geometry.py
       - pipeline/cameras.py
-      - pipeline/synth
       - pipeline/io/field.py
       - pipeline/io/masks.py
       - pipeline/io/stage_inputs.py
@@ -269,9 +270,9 @@ stages:
       - stages/field.py
       - pipeline/field
       - pipeline/hull.py
+      - pipeline/projection.py
       - pipeline/cameras.py
       - pipeline/geometry.py
-      - pipeline/synth
       - pipeline/io/fanin.py
       - pipeline/io/field.py
       - pipeline/io/masks.py
@@ -315,7 +316,8 @@ stages:
       - pipeline/field
       - pipeline/mesh/check.py
       - pipeline/render/compare.py
-      - pipeline/hull.py
+      - pipeline/render/texels.py
+      - pipeline/projection.py
       - pipeline/cameras.py
       - pipeline/geometry.py
       - pipeline/synth
@@ -389,7 +391,7 @@ stages:
       - pipeline/io/views.py
       - pipeline/io/field.py
       - pipeline/field
-      - pipeline/hull.py
+      - pipeline/projection.py
       - pipeline/render
       - pipeline/synth
     params:
@@ -430,7 +432,7 @@ stages:
       - pipeline/field/views.py
       - pipeline/cameras.py
       - pipeline/geometry.py
-      - pipeline/hull.py
+      - pipeline/projection.py
       - pipeline/io/capture.py
       - pipeline/io/fanin.py
       - pipeline/io/field.py

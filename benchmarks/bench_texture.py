@@ -40,7 +40,7 @@ from pipeline.io.capture import read_ground_truth  # noqa: E402
 from pipeline.params import FieldParams  # noqa: E402
 from pipeline.render.compare import surface_colors  # noqa: E402
 from pipeline.render.mesh_render import MeshRenderer  # noqa: E402
-from pipeline.synth.render import to_uint8  # noqa: E402
+from pipeline.render.texels import to_uint8  # noqa: E402
 from pipeline.texture.atlas import interpolate_vertex_colors, texel_surface, unwrap  # noqa: E402
 from pipeline.texture.field_color import field_texel_colors  # noqa: E402
 from pipeline.texture.frames import FramesBakeConfig, bake_frames  # noqa: E402

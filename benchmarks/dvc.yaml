@@ -42,9 +42,11 @@ stages:
         - benchmarks/bench_params.py
         - stages/frames.py
         - pipeline/synth
+        - pipeline/render/texels.py
         - pipeline/frames.py
         - pipeline/mask
         - pipeline/hull.py
+        - pipeline/projection.py
         - pipeline/carve.py
         - pipeline/cameras.py
         - pipeline/geometry.py
@@ -77,8 +79,8 @@ stages:
         - stages/joint_field.py
         - stages/field.py
         - pipeline/field
-        - pipeline/synth
         - pipeline/hull.py
+        - pipeline/projection.py
         - pipeline/carve.py
         - pipeline/cameras.py
         - pipeline/geometry.py
@@ -124,7 +126,7 @@ stages:
       - pipeline/render
       - pipeline/synth
       - pipeline/dimensions.py
-      - pipeline/hull.py
+      - pipeline/projection.py
       - pipeline/cameras.py
       - pipeline/geometry.py
       - pipeline/io/export.py
@@ -159,8 +161,8 @@ stages:
         - benchmarks/bench_params.py
         - pipeline/field
         - pipeline/mesh/check.py
-        - pipeline/synth
         - pipeline/hull.py
+        - pipeline/projection.py
         - pipeline/carve.py
         - pipeline/cameras.py
         - pipeline/geometry.py
@@ -202,7 +204,7 @@ stages:
       - pipeline/render
       - pipeline/synth
       - pipeline/field/views.py
-      - pipeline/hull.py
+      - pipeline/projection.py
       - pipeline/cameras.py
       - pipeline/geometry.py
       - pipeline/io/capture.py

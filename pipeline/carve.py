@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 
 from pipeline.cameras import Intrinsics
-from pipeline.hull import VoxelGrid, project
+from pipeline.hull import VoxelGrid
+from pipeline.projection import project
 
 # The voxel centres of a block of n^3 voxels of side s lie within sqrt(3)/2 (n - 1) s of
 # its centre, so they project within that * f / depth of its centre's pixel; 1.5x covers

@@ -32,6 +32,7 @@ from tqdm import tqdm
 from pipeline.cameras import CameraSet
 from pipeline.errors import ReconstructionError
 from pipeline.io.cameras import camera_set_from_reconstruction
+from pipeline.io.sfm_workspace import SfmWorkspace, file_digests
 from pipeline.params import SfmParams
 
 log = logging.getLogger(__name__)
@@ -85,12 +86,6 @@ def image_pairs(n: int, params: SfmParams) -> list[tuple[int, int]]:
 
 def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def file_digests(image_dir: Path, names: Sequence[str]) -> list[str]:
-    """Content hashes of the frame files: a re-taken video with the same frame names
-    and even the same file sizes must not reuse stale features."""
-    return [hashlib.sha1((Path(image_dir) / n).read_bytes()).hexdigest() for n in names]
 
 
 def cache_keys(names: Sequence[str], digests: Sequence[str], params: SfmParams) -> dict:
@@ -165,57 +160,7 @@ def _step(name: str, timings: dict) -> Iterator[None]:
              timings["cpu"][name])  # fmt: skip
 
 
-class _Workspace:
-    """The work directory: database.db (kept), pairs.txt, state.json, mapping/ (scratch)."""
-
-    def __init__(self, root: Path):
-        self.root = Path(root)
-        self.db = self.root / "database.db"
-        self.pairs = self.root / "pairs.txt"
-        self.state_path = self.root / "state.json"
-        self.mapping = self.root / "mapping"
-
-    def state(self) -> dict:
-        try:
-            return json.loads(self.state_path.read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
-            return {}
-
-    def set_state(self, **kv) -> None:
-        state = {**self.state(), **kv}
-        tmp = self.state_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(state, indent=2))
-        tmp.replace(self.state_path)
-
-    def prepare(self, keys: dict) -> dict:
-        """Drop what the keys invalidate; return the state of what can be reused."""
-        self.root.mkdir(parents=True, exist_ok=True)
-        state = self.state()
-        if state.get("features_key") != keys["features"] or not self._db_readable():
-            self.db.unlink(missing_ok=True)
-            state = {"features_key": keys["features"], "matches_key": keys["matches"]}
-            self.state_path.write_text(json.dumps(state))
-        elif state.get("matches_key") != keys["matches"]:
-            with contextlib.closing(pycolmap.Database.open(self.db)) as db:
-                db.clear_matches()
-                db.clear_two_view_geometries()
-            state = {k: v for k, v in state.items() if k.startswith("features")}
-            state["matches_key"] = keys["matches"]
-            self.state_path.write_text(json.dumps(state))
-        return state
-
-    def _db_readable(self) -> bool:
-        if not self.db.exists():
-            return False
-        try:
-            with contextlib.closing(pycolmap.Database.open(self.db)) as db:
-                db.num_images()
-            return True
-        except Exception:  # noqa: BLE001 - a killed run may leave a broken file
-            return False
-
-
-def _extract(ws: _Workspace, image_dir: Path, names: list[str], params: SfmParams) -> None:
+def _extract(ws: SfmWorkspace, image_dir: Path, names: list[str], params: SfmParams) -> None:
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "OPENCV"  # initial focal 1.2 * max side (COLMAP default)
     ext = pycolmap.FeatureExtractionOptions()
@@ -244,7 +189,7 @@ def _verification_options(params: SfmParams) -> pycolmap.TwoViewGeometryOptions:
     return opts
 
 
-def _match(ws: _Workspace, names: list[str], params: SfmParams) -> int:
+def _match(ws: SfmWorkspace, names: list[str], params: SfmParams) -> int:
     pairs = image_pairs(len(names), params)
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = params.num_threads
@@ -307,7 +252,7 @@ def _largest(models: dict) -> pycolmap.Reconstruction | None:
     return max(models, key=lambda m: m.num_reg_images()) if models else None
 
 
-def _map(ws: _Workspace, image_dir: Path, n: int, params: SfmParams, timings: dict):
+def _map(ws: SfmWorkspace, image_dir: Path, n: int, params: SfmParams, timings: dict):
     """-> (largest model or None, mapper used, fallback used)."""
     shutil.rmtree(ws.mapping, ignore_errors=True)
     ws.mapping.mkdir(parents=True)
@@ -347,7 +292,7 @@ def run_sfm(
     t_start = time.perf_counter()
     timings: dict[str, dict[str, float]] = {"wall": {}, "cpu": {}}
     c_start = time.process_time()
-    ws = _Workspace(work_dir)
+    ws = SfmWorkspace(work_dir)
     keys = cache_keys(names, file_digests(image_dir, names), params)
     pycolmap.set_random_seed(params.seed)
     with _colmap_quiet():

@@ -101,3 +101,18 @@ def test_stage_deps_cover_the_code_it_imports(name):
         if not any(p == c or c in p.parents for c in covered)
     )  # fmt: skip
     assert not missing, f"dvc.yaml stage {name} lacks deps: {missing}"
+
+
+@pytest.mark.parametrize("name", sorted(STAGES))
+def test_stage_code_deps_are_all_imported(name):
+    """A code dep the stage never imports reruns it for nothing when that file changes
+    (the synthetic renderer once rerun masks, fields and registration). Data deps under
+    pipeline/ (the report's viewer assets: no .py file) are not code."""
+    files = project_files(f"stages.{name}")
+    unused = [
+        d for d in _body(name)["deps"]
+        if d.startswith(("pipeline/", "stages/"))
+        and (d.endswith(".py") or any((REPO / d).rglob("*.py")))
+        and not any(p == REPO / d or REPO / d in p.parents for p in files)
+    ]  # fmt: skip
+    assert not unused, f"dvc.yaml stage {name} depends on code it does not import: {unused}"

@@ -8,15 +8,8 @@ import pytest
 
 from pipeline.cameras import Intrinsics
 from pipeline.geometry import look_at_cam_from_world
-from pipeline.hull import (
-    VoxelGrid,
-    carve,
-    hull_bounds,
-    largest_component,
-    project,
-    project_f32,
-    render_silhouette,
-)
+from pipeline.hull import VoxelGrid, carve, hull_bounds, largest_component, render_silhouette
+from pipeline.projection import project, project_f32
 
 CENTER = np.array([0.02, -0.01, 0.05])
 RADIUS = 0.04

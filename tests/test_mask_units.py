@@ -17,7 +17,7 @@ from pipeline.cameras import Intrinsics
 from pipeline.carve import carve_coarse_to_fine
 from pipeline.errors import InputError, ParamsError
 from pipeline.geometry import look_at_cam_from_world
-from pipeline.hull import VoxelGrid, carve, project, project_opencv, render_silhouette
+from pipeline.hull import VoxelGrid, carve, render_silhouette
 from pipeline.io.atomic import write_json
 from pipeline.io.mask_box import set_mask_box_text, write_mask_box
 from pipeline.io.masks import read_masks, write_masks
@@ -27,6 +27,7 @@ from pipeline.mask.region import Region, regrid
 from pipeline.mask.sheet import contact_sheet, encode_jpeg
 from pipeline.mask.views import View, iou, scene_centre
 from pipeline.params import MaskBox, MaskParams, load_params
+from pipeline.projection import project, project_opencv
 from tests._shared import REPO
 
 K = Intrinsics(320, 240, 280.0, 280.0, 159.5, 119.5, k1=-0.06, k2=0.015, p1=4e-4, p2=-3e-4)

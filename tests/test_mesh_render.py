@@ -16,8 +16,8 @@ from pipeline.cameras import Intrinsics
 from pipeline.field.analytic import SphereField
 from pipeline.field.extract import extract_mesh
 from pipeline.geometry import look_at_cam_from_world
-from pipeline.hull import project
 from pipeline.io.capture import read_ground_truth
+from pipeline.projection import project
 from pipeline.render.compare import (
     chamfer,
     face_normals,

@@ -32,16 +32,10 @@ from pipeline.io.cameras import (
     write_colmap_model,
     write_transforms_json,
 )
+from pipeline.io.sfm_workspace import SfmWorkspace, file_digests
 from pipeline.io.stage_inputs import read_cameras
 from pipeline.params import FramesParams, SfmParams, VideoParams
-from pipeline.sfm import (
-    _extract,
-    _Workspace,
-    cache_keys,
-    file_digests,
-    run_sfm,
-    sequential_pairs,
-)
+from pipeline.sfm import _extract, cache_keys, run_sfm, sequential_pairs
 from stages import frames as frames_stage
 from stages import sfm as sfm_stage
 from tests._shared import require_shared
@@ -391,7 +385,7 @@ def test_too_few_registered_lists_frames_then_resumes(tmp_path, mixed_frames):
     work = tmp_path / "work" / "mixed"
     # A run killed during feature extraction: 5 frames in the database, not marked done.
     params = SfmParams(max_num_features=2048)
-    killed = _Workspace(work)
+    killed = SfmWorkspace(work)
     killed.prepare(cache_keys(names, file_digests(mixed_frames / "images", names), params))
     _extract(killed, mixed_frames / "images", names[:5], params)
     # 10/13 = 77 % < 80 %: global, then the incremental fallback, then an error naming frames.

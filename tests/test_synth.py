@@ -13,8 +13,9 @@ from pipeline.geometry import look_at_cam_from_world, transform_points
 from pipeline.io.capture import load_object, read_ground_truth, write_capture
 from pipeline.io.mesh import read_obj, write_obj
 from pipeline.params import BoardParams, SynthParams
+from pipeline.render.texels import to_uint8
 from pipeline.synth.capture import plan_capture, render_video, synth_intrinsics
-from pipeline.synth.render import AMBIENT, DIFFUSE, LIGHT_DIR, Renderer, to_uint8
+from pipeline.synth.render import AMBIENT, DIFFUSE, LIGHT_DIR, Renderer
 from pipeline.synth.scene import (
     REST_ROTATIONS,
     TexturedMesh,

@@ -18,7 +18,7 @@ from pipeline.field.extract import extract_mesh
 from pipeline.geometry import make_transform, transform_points, triangle_areas
 from pipeline.io.export import write_textured
 from pipeline.mesh.decimate import decimate
-from pipeline.synth.render import lookup, rgba8
+from pipeline.render.texels import lookup, rgba8
 from pipeline.texture.atlas import (
     rasterize,
     rasterize_reference,

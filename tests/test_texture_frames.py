@@ -20,7 +20,7 @@ from pipeline.mesh.decimate import decimate, is_closed
 from pipeline.render.compare import surface_colors
 from pipeline.render.mesh_render import MeshRenderer
 from pipeline.render.metrics import error_sums, masked_pixels
-from pipeline.synth.render import to_uint8
+from pipeline.render.texels import to_uint8
 from pipeline.texture.atlas import interpolate_vertex_colors, texel_surface, unwrap
 from pipeline.texture.frames import FramesBakeConfig, bake_frames, even_subset
 from tests._shared import REPO

@@ -15,7 +15,7 @@ import torch.nn.functional as F  # noqa: N812
 from scipy import ndimage
 
 from pipeline.field.model import NeuSField
-from pipeline.hull import project
+from pipeline.projection import project
 
 
 def hull_sdf(occ: np.ndarray) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 All views' pixels are stored flat (global pixel id = view offset + row * W + col) so
 a batch of rays across views is one ``randint`` plus gathers. Directions come from
-pipeline/synth/render.normalized_coords (OpenCV distortion, pixel centres at
+pipeline/projection.normalized_coords (OpenCV distortion, pixel centres at
 integers): closed form without distortion, otherwise a per-intrinsics lookup map
 computed once.
 """
@@ -17,7 +17,7 @@ import torch
 
 from pipeline.cameras import Intrinsics
 from pipeline.errors import InputError
-from pipeline.synth.render import normalized_coords
+from pipeline.projection import normalized_coords
 
 
 @dataclass

@@ -21,7 +21,7 @@ from pipeline.mask.refine import Seeds, clean, grabcut, seeds_from_projection, t
 from pipeline.mask.region import FIRST_VOXEL_PX, Region, grid_around
 from pipeline.mask.views import View, dilate, erode, project, scene_centre, splat
 from pipeline.params import MaskParams
-from pipeline.synth.render import normalized_coords
+from pipeline.projection import normalized_coords
 
 DEPTH_HALF_RANGE = 3.0  # without points: +-3 object radii around the guessed depth
 BOX_SLACK_PX = 2

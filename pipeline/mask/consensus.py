@@ -27,10 +27,11 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from pipeline.hull import VoxelGrid, hull_bounds, project_f32
+from pipeline.hull import VoxelGrid, hull_bounds
 from pipeline.mask.propagate import carving_views, parallel_map
 from pipeline.mask.region import Region
 from pipeline.mask.views import View
+from pipeline.projection import project_f32
 
 REMAP_WIDTH = 4096  # cv2.remap's maps must be narrower than SHRT_MAX: sample in rows
 OUT_OF_VIEW = 1e6  # signed distance outside an image: no evidence, never a miss

@@ -19,7 +19,7 @@ from scipy import ndimage
 
 from pipeline.carve import carve_coarse_to_fine
 from pipeline.errors import InputError
-from pipeline.hull import VoxelGrid, project
+from pipeline.hull import VoxelGrid
 from pipeline.mask.plane import TableCue
 from pipeline.mask.propagate import min_views, parallel_map
 from pipeline.mask.region import (
@@ -32,6 +32,7 @@ from pipeline.mask.region import (
 )
 from pipeline.mask.views import View
 from pipeline.params import MaskParams
+from pipeline.projection import project
 
 RISE = 3  # an object's cluster rises this many min_height_m above the table
 GROW_ROUNDS = 3  # the first region's box grows at most this often ...

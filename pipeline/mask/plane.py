@@ -22,9 +22,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from pipeline.hull import project
 from pipeline.mask.views import View, disc
-from pipeline.synth.render import normalized_coords
+from pipeline.projection import normalized_coords, project
 
 NEAR_MIN_DEG = 5.0
 ANGLE_RANGE_DEG = (8.0, 45.0)

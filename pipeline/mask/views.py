@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from pipeline.cameras import CameraSet, Intrinsics
-from pipeline.hull import project
+from pipeline.projection import project
 
 
 @dataclass

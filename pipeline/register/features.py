@@ -21,8 +21,8 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from pipeline.cameras import Intrinsics
+from pipeline.projection import normalized_coords
 from pipeline.register.validate import Silhouettes, ViewSet
-from pipeline.synth.render import normalized_coords
 
 
 @dataclass

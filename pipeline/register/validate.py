@@ -11,9 +11,8 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from pipeline.cameras import Intrinsics
-from pipeline.hull import in_image, project
+from pipeline.projection import in_image, normalized_coords, project
 from pipeline.register.cloud import PartialMesh
-from pipeline.synth.render import normalized_coords
 
 TABLE_TOL_M = 0.001  # hits this far under a view's table still count (its plane's error)
 

@@ -21,8 +21,9 @@ import open3d as o3d
 
 from pipeline.cameras import Intrinsics
 from pipeline.geometry import signed_volume, triangle_areas
-from pipeline.hull import project
-from pipeline.synth.render import AMBIENT, DIFFUSE, LIGHT_DIR, lookup, rgba8
+from pipeline.projection import project
+from pipeline.render.texels import lookup, rgba8
+from pipeline.synth.render import AMBIENT, DIFFUSE, LIGHT_DIR
 from pipeline.synth.scene import TexturedMesh
 
 

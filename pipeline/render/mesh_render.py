@@ -5,7 +5,7 @@ of rerendered meshes) and to compare meshes with the synthetic ground truth.
 
 One ray per pixel centre (integer pixel coordinates, OpenCV convention); with lens
 distortion the ray of a pixel is that of its undistorted normalised coordinates
-(``pipeline.synth.render.normalized_coords``), so the image comes out distorted like
+(``pipeline.projection.normalized_coords``), so the image comes out distorted like
 the frames. Colours are unlit: vertex colours interpolated barycentrically, or the
 bilinear texel at the interpolated UV (``TexturedMesh`` convention, v up). Depth is
 the camera z of the hit in the mesh's units, ``inf`` where the ray hits nothing.
@@ -19,7 +19,8 @@ import numpy as np
 import open3d as o3d
 
 from pipeline.cameras import Intrinsics
-from pipeline.synth.render import lookup, pixel_grid_coords, rgba8
+from pipeline.projection import pixel_grid_coords
+from pipeline.render.texels import lookup, rgba8
 from pipeline.synth.scene import TexturedMesh
 
 NO_HIT = -1

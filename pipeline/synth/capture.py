@@ -17,7 +17,8 @@ from pipeline.cameras import Intrinsics
 from pipeline.errors import ParamsError
 from pipeline.geometry import transform_points
 from pipeline.params import BoardParams, SynthParams
-from pipeline.synth.render import Renderer, RenderResult, to_uint8
+from pipeline.render.texels import to_uint8
+from pipeline.synth.render import Renderer, RenderResult
 from pipeline.synth.scene import TexturedMesh, place_object, scene_center
 from pipeline.synth.trajectory import OrbitPath, SmoothNoise
 

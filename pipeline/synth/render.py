@@ -8,7 +8,8 @@ subsamples are box-filtered to pixels (``supersample`` x ``supersample`` each).
 Pixel convention: integer coordinates are pixel centres (OpenCV). Subsample
 (a, b) of pixel (u, v) sits at ``(u + (b + 0.5) / ss - 0.5, v + (a + 0.5) / ss - 0.5)``.
 With distortion the ray through a pixel is that of its undistorted normalised
-coordinates (``cv2.undistortPoints`` iterated to convergence, checked by
+coordinates (``pipeline.projection.normalized_coords``: ``cv2.undistortPoints`` iterated
+to convergence, checked by
 re-projection), so the image is rendered distorted.
 
 Mask and depth are those of the ray through the pixel centre (one extra ray per
@@ -27,7 +28,6 @@ casts every ray and shades every hit the obvious way; the two agree (tested).
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import cv2
@@ -35,9 +35,9 @@ import numpy as np
 import open3d as o3d
 
 from pipeline.cameras import Intrinsics
-from pipeline.errors import ParamsError
-from pipeline.hull import project
 from pipeline.params import BoardParams
+from pipeline.projection import normalized_coords, subsample_grid
+from pipeline.render.texels import lookup, rgba8, to_uint8
 from pipeline.synth.scene import (
     TABLE_SIDE_M,
     TABLE_Z_M,
@@ -59,66 +59,6 @@ class RenderResult:
     rgb: np.ndarray  # [H, W, 3] uint8
     mask: np.ndarray  # [H, W] bool, object
     depth: np.ndarray | None  # [H, W] float32, camera z in metres, inf = no hit; None: not asked
-
-
-def to_uint8(rgb: np.ndarray) -> np.ndarray:
-    return np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
-
-
-def subsample_grid(intr: Intrinsics, ss: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates (u, v) of every subsample, each [H*ss, W*ss] float64."""
-    off = (np.arange(ss) + 0.5) / ss - 0.5
-    u = (np.arange(intr.width)[:, None] + off[None, :]).reshape(-1)
-    v = (np.arange(intr.height)[:, None] + off[None, :]).reshape(-1)
-    return np.meshgrid(u, v)
-
-
-def normalized_coords(intr: Intrinsics, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Undistorted normalised image coordinates [.., 2] of distorted pixels (u, v)."""
-    pts = np.stack([u, v], -1).reshape(-1, 1, 2).astype(np.float64)
-    if not intr.has_distortion:
-        return ((pts - [intr.cx, intr.cy]) / [intr.fx, intr.fy]).reshape(*np.shape(u), 2)
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    out = cv2.undistortPoints(pts, intr.K, intr.dist, criteria=crit)
-    back, _ = project(np.concatenate([out, np.ones_like(out[..., :1])], -1).reshape(-1, 3),
-                      intr, np.eye(4))  # fmt: skip
-    if not np.all(np.abs(back - pts.reshape(-1, 2)) < 1e-4):
-        raise ParamsError(
-            f"distortion k1={intr.k1}, k2={intr.k2} cannot be inverted over the whole image: "
-            "use milder values"
-        )
-    return out.reshape(*np.shape(u), 2)
-
-
-@functools.lru_cache(maxsize=8)
-def pixel_grid_coords(intr: Intrinsics) -> np.ndarray:
-    """normalized_coords of every pixel centre [H, W, 2] (read-only; cached per camera:
-    renders of many frames of one camera undistort the grid once)."""
-    u, v = np.meshgrid(np.arange(intr.width, dtype=float), np.arange(intr.height, dtype=float))
-    out = normalized_coords(intr, u, v)
-    out.setflags(write=False)
-    return out
-
-
-def rgba8(img: np.ndarray) -> np.ndarray:
-    """float [.., 3] in [0, 1] -> uint8 [.., 4]: cv2.remap's fastest texture layout."""
-    out = np.zeros((*img.shape[:-1], 4), np.uint8)
-    out[..., :3] = np.clip(img * 255.0 + 0.5, 0, 255)
-    return out
-
-
-def lookup(texture: np.ndarray, col: np.ndarray, row: np.ndarray) -> np.ndarray:
-    """Bilinear texels [N, C] at flat float texel coordinates (texel centres at integers)."""
-    n = col.size
-    if n == 0:
-        return np.zeros((0, texture.shape[2]), texture.dtype)
-    width = 2048  # cv2.remap wants both map sides < 32767: fold the flat list into rows
-    rows = -(-n // width)
-    maps = np.zeros((2, rows * width), np.float32)
-    maps[0, :n], maps[1, :n] = col.reshape(-1), row.reshape(-1)
-    out = cv2.remap(texture, maps[0].reshape(rows, width), maps[1].reshape(rows, width),
-                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
-    return out.reshape(-1, texture.shape[2])[:n]
 
 
 @dataclass

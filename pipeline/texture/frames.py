@@ -2,7 +2,7 @@
 
 For every view (a frame with its camera in the mesh's world, its object mask): the
 texel's surface point is projected with the camera model (distortion included,
-pipeline/hull.py::project); it counts when it faces the camera (cos of the viewing
+pipeline/projection.py::project); it counts when it faces the camera (cos of the viewing
 angle above ``min_cos``), lands inside the image and inside the object mask (eroded
 ``mask_erode_px``: silhouette pixels mix in the background), and the camera ray to it
 hits the mesh first (open3d ray casting, depth test within ``visibility_tol_m``).
@@ -34,8 +34,8 @@ from tqdm import tqdm
 
 from pipeline.field.views import TrainView
 from pipeline.geometry import signed_volume
-from pipeline.hull import project
-from pipeline.synth.render import lookup
+from pipeline.projection import project
+from pipeline.render.texels import lookup
 from pipeline.texture.atlas import TexelSurface
 
 
