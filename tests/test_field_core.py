@@ -386,6 +386,12 @@ def test_background_rays_are_trained_every_step(views, trained):
     band = np.mean([r["band_share"] for r in late])
     assert band > 0.05
     assert np.mean([r["n_samples"] for r in late]) > 0.6 * cfg.samples_per_step  # still full
+
+
+@pytest.mark.slow  # a second training (~30 s); the fast test above keeps the preset's check
+def test_if_room_sizing_cuts_the_background_rays(views, trained):
+    late = trained.log[len(trained.log) // 3:]
+    band = np.mean([r["band_share"] for r in late])
     old = train_field(views, unit_from_world(), FieldParams(preset="quick", steps=300,
                       background_rays="if_room"), progress=False)  # fmt: skip
     late_old = old.log[len(old.log) // 3:]

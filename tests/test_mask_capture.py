@@ -1,9 +1,12 @@
 """Mask stage on synthetic captures, scored against their exact masks.
 
 The committed demo capture (data/capture: procedural box, upright and flipped) goes
-through frames -> sfm -> marker once per session (in a temporary folder), then through
-the mask stage: geometric for both placements, box mode for one. The slow tests: a HOPE
-soup can capture and the Fuze bottle standing on its cap (../shared/data/meshes).
+through frames -> sfm -> marker -> mask (geometric) once per session, by `dvc repro` in
+the temporary project that tests/test_pipeline_dvc.py goes on with (tests/conftest.py):
+the same stages and params.yaml's frames/sfm/marker/mask sections, so the work is not
+done twice. Box mode runs here on one placement. The slow tests: a HOPE soup can capture
+and the Fuze bottle standing on its cap (../shared/data/meshes), through the stages' own
+entry points.
 """
 
 from __future__ import annotations
@@ -76,16 +79,21 @@ def scores(gt_path: Path, inputs: dict, masks_dir: Path, video: str) -> np.ndarr
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    out = tmp_path_factory.mktemp("mask_demo")
-    return out, {v: front_end(REPO / "data/capture", v, out) for v in VIDEOS}
+def demo(project, front_end_repro):
+    """(the project's data/, each video's mask-stage inputs) after `dvc repro mask@...`."""
+    data = project / "data"
+    return data, {v: {"frames": data / "frames" / v, "sfm": data / "sfm" / v,
+                      "marker": data / "markers" / f"{v}.json"} for v in VIDEOS}  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def geometric(demo):
-    # upright only: tests/test_pipeline_dvc.py scores both videos' masks from `dvc repro`
-    out, inputs = demo
-    return {v: run_mask(inputs[v], out, v, MaskParams()) for v in ("upright",)}
+    """The geometric masks of the upright video as the mask stage wrote them with
+    params.yaml's mask section; tests/test_pipeline_dvc.py scores both videos' masks."""
+    data, _ = demo
+    return {"upright": {"masks": data / "masks" / "upright",
+                        "metrics": data / "metrics" / "mask" / "upright.json"}}  # fmt: skip
+
 
 
 @pytest.mark.parametrize("video", ["upright"])

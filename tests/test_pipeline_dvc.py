@@ -1,17 +1,17 @@
 """End to end: `dvc repro` on the embedded demo capture, scored against its ground truth.
 
-One run (session scope, in a temporary copy of the project) serves every check:
-SfM accuracy, marker scale, masks, per-video fields and partial meshes, the DVC
-graph's content hashing and bad input. The copy trains the fields with the
-`quick` preset (FIELD_OVERRIDES) to keep the default test run short.
+One run (session scope, tests/conftest.py, in a temporary copy of the project:
+tests/_dvc_project.py) serves every check: SfM accuracy, marker scale, masks, per-video
+fields and partial meshes, the DVC graph's content hashing and bad input (and the mask
+tests of tests/test_mask_capture.py read its masks). The copy trains the fields with the
+`quick` preset and a smaller fan-in (FIELD_OVERRIDES, FAN_IN_OVERRIDES) to keep the
+default test run short.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -32,82 +32,19 @@ from pipeline.geometry import (
 from pipeline.io.atomic import read_json
 from pipeline.io.capture import read_ground_truth
 from pipeline.io.masks import read_masks
-
-REPO = Path(__file__).resolve().parents[1]
-VIDEOS = ("upright", "flipped")
-COPY = ["pyproject.toml", "dvc.yaml", "params.yaml", "pipeline", "stages", "data/capture",
-        ".dvc/config", ".dvcignore", ".gitignore"]  # fmt: skip
-FIELD_OVERRIDES = {"preset": "quick"}
-# the joint field at the per-video fields' quick settings (its default preset is ~10 min),
-# a small texture: the test checks the plumbing and the geometry, benchmarks the rest
-FAN_IN_OVERRIDES = {"joint_field": {"preset": "quick", "steps": 600},
-                    "texture": {"size": 512, "max_views": 8, "eval_views": 4},
-                    "eval": {"frames": 8}}  # fmt: skip
-N_EVAL = 8
-PER_VIDEO = ("frames", "sfm", "marker", "mask", "field", "partial_mesh")
-FAN_IN = ("scale", "register", "joint_field", "mesh", "decimate", "texture", "evaluate",
-          "report")  # fmt: skip
+from tests._dvc_project import (
+    FAN_IN,
+    N_EVAL,
+    PER_VIDEO,
+    VIDEOS,
+    dvc,
+    ran_stages,
+    sh,
+)
 
 
-def _env() -> dict:
-    env = dict(os.environ)
-    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    for k, v in {"GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
-                 "GIT_COMMITTER_EMAIL": "t@t", "DVC_NO_ANALYTICS": "1"}.items():  # fmt: skip
-        env.setdefault(k, v)
-    return env
-
-
-def _sh(cwd: Path, *cmd: str, check: bool = True) -> subprocess.CompletedProcess:
-    proc = subprocess.run(cmd, cwd=cwd, env=_env(), capture_output=True, text=True)
-    if check and proc.returncode != 0:
-        tail = f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-        raise AssertionError(f"{' '.join(cmd)} failed:\n{tail}")
-    return proc
-
-
-def _dvc(cwd: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess:
-    return _sh(cwd, sys.executable, "-m", "dvc", *args, check=check)
-
-
-def _ran(proc: subprocess.CompletedProcess) -> set[str]:
-    out = proc.stdout + proc.stderr
-    return {line.split("'")[1] for line in out.splitlines() if line.startswith("Running stage '")}
-
-
-@pytest.fixture(scope="session")
-def project(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("project")
-    for rel in COPY:
-        src, dst = REPO / rel, root / rel
-        if not src.exists():
-            continue
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        if src.is_dir():
-            shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
-        else:
-            shutil.copy2(src, dst)
-    params = yaml.safe_load((root / "params.yaml").read_text())
-    params["field"].update(FIELD_OVERRIDES)
-    for section, values in FAN_IN_OVERRIDES.items():
-        params[section].update(values)
-    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    _sh(root, "git", "init", "-q")
-    _sh(root, "git", "add", "-A")
-    _sh(root, "git", "commit", "-qm", "copy")
-    return root
-
-
-@pytest.fixture(scope="session")
-def repro(project) -> subprocess.CompletedProcess:
-    proc = _dvc(project, "repro")
-    _sh(project, "git", "add", "-A")  # dvc.lock and the .gitignore files DVC wrote
-    _sh(project, "git", "commit", "-qm", "repro")  # what a user commits; experiments need it
-    return proc
-
-
-def test_repro_runs_every_stage(project, repro):
-    ran = _ran(repro)
+def test_repro_runs_every_stage(project, front_end_repro, repro):
+    ran = ran_stages(front_end_repro) | ran_stages(repro)
     assert ran == {f"{s}@{v}" for s in PER_VIDEO for v in VIDEOS} | set(FAN_IN)
     for v in VIDEOS:
         assert (project / f"data/sfm/{v}/cameras.json").exists()
@@ -200,7 +137,7 @@ def test_manual_points_on_the_reconstructed_meshes_agree_with_auto(project, repr
         for a, b in zip(clicked["upright"], clicked["flipped"], strict=True)]}  # fmt: skip
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     out = tmp_path / "transforms.json"
-    _sh(project, sys.executable, "-m", "stages.register", "--params", str(tmp_path / "params.yaml"),
+    sh(project, sys.executable, "-m", "stages.register", "--params", str(tmp_path / "params.yaml"),
         "--in-partial", "data/partial", "--in-masks", "data/masks", "--in-frames", "data/frames",
         "--in-sfm", "data/sfm", "--in-markers", "data/markers",
         "--in-scale", "data/fused/scale.json", "--out-register", str(out),
@@ -266,19 +203,19 @@ def test_evaluation_and_report(project, repro):
 
 
 def test_mesh_resolution_experiment_reruns_only_mesh_and_after(project, repro):
-    before = _sh(project, "git", "stash", "list").stdout
-    proc = _dvc(project, "exp", "run", "-S", "mesh.resolution=96")
-    ran = _ran(proc)
+    before = sh(project, "git", "stash", "list").stdout
+    proc = dvc(project, "exp", "run", "-S", "mesh.resolution=96")
+    ran = ran_stages(proc)
     assert ran == {"mesh", "decimate", "texture", "evaluate", "report"}, ran
     m = read_json(project / "data/metrics/mesh.json")
     assert m["resolution"] == 96
     # back to the committed params and outputs for the tests that follow
     # params.yaml, dvc.lock and the uncached metrics/plots are in git (the repro commit),
     # the cached outputs in DVC's cache
-    _sh(project, "git", "checkout", "--", ".")
-    _dvc(project, "checkout", "--force")
-    assert _sh(project, "git", "stash", "list").stdout == before
-    assert "changed" not in _dvc(project, "status").stdout
+    sh(project, "git", "checkout", "--", ".")
+    dvc(project, "checkout", "--force")
+    assert sh(project, "git", "stash", "list").stdout == before
+    assert "changed" not in dvc(project, "status").stdout
 
 
 SWEEP = (64, 96)
@@ -302,31 +239,31 @@ def _exp_rows(shown: list) -> dict[int, dict]:
 def test_queued_resolution_sweep(project, repro):
     """The README's sweep: queued experiments, one worker, then a table of resolution vs
     mesh size, time and metrics. Each experiment reruns mesh and the stages after it."""
-    head = _sh(project, "git", "rev-parse", "HEAD").stdout
-    _dvc(project, "exp", "run", "--queue", "-S", f"mesh.resolution={','.join(map(str, SWEEP))}")
-    _dvc(project, "queue", "start", "-j", "1")
+    head = sh(project, "git", "rev-parse", "HEAD").stdout
+    dvc(project, "exp", "run", "--queue", "-S", f"mesh.resolution={','.join(map(str, SWEEP))}")
+    dvc(project, "queue", "start", "-j", "1")
     deadline = time.monotonic() + 1800
     while time.monotonic() < deadline:
-        status = _dvc(project, "queue", "status").stdout
+        status = dvc(project, "queue", "status").stdout
         if not any(w in status for w in ("Queued", "Running")):
             break
         time.sleep(10)
     assert "Failed" not in status, status
-    rows = _exp_rows(json.loads(_dvc(project, "exp", "show", "--json").stdout))
+    rows = _exp_rows(json.loads(dvc(project, "exp", "show", "--json").stdout))
     assert set(rows) >= set(SWEEP), (rows.keys(), status)
     faces = [rows[r]["faces"] for r in SWEEP]
     assert faces == sorted(faces) and faces[0] < faces[-1]  # finer grid, more faces
     assert all(rows[r]["resolution"] == r and rows[r]["closed"] for r in SWEEP)
-    table = _dvc(project, "exp", "show", "--md", "--only-changed").stdout
+    table = dvc(project, "exp", "show", "--md", "--only-changed").stdout
     assert "mesh.resolution" in table and "psnr" in table.lower()
     # queued experiments never touch the workspace
-    assert _sh(project, "git", "rev-parse", "HEAD").stdout == head
-    assert "changed" not in _dvc(project, "status").stdout
-    _dvc(project, "exp", "remove", "--all-commits")
+    assert sh(project, "git", "rev-parse", "HEAD").stdout == head
+    assert "changed" not in dvc(project, "status").stdout
+    dvc(project, "exp", "remove", "--all-commits")
 
 
 def test_changing_one_video_reruns_only_its_branch(project, repro):
-    assert "changed" not in _dvc(project, "status").stdout
+    assert "changed" not in dvc(project, "status").stdout
     video = project / "data/capture/upright.mp4"
     cap = cv2.VideoCapture(str(video))
     frames = []
@@ -343,14 +280,17 @@ def test_changing_one_video_reruns_only_its_branch(project, repro):
         writer.write(cv2.convertScaleAbs(f, alpha=1.0, beta=3))
     writer.release()
     os.replace(tmp, video)
-    status = _dvc(project, "status").stdout
+    status = dvc(project, "status").stdout
     assert "frames@upright" in status and "flipped" not in status
-    # Rerun the branch up to the masks (the fields would retrain: minutes).
-    ran = _ran(_dvc(project, "repro", "mask@upright"))
-    assert "frames@upright" in ran and not any("flipped" in s for s in ran)
-    left = _changed_stages(_dvc(project, "status").stdout)
-    # the rest of its branch and the fan-in (it reads every video's masks), never flipped's
-    assert left <= {"field@upright", "partial_mesh@upright", *FAN_IN}, left
+    # Rerun the branch's first two stages (the new frames flow into SfM; the rest would
+    # retrain fields: minutes, and DVC's status already says what they would do).
+    ran = ran_stages(dvc(project, "repro", "sfm@upright"))
+    assert ran == {"frames@upright", "sfm@upright"}, ran
+    left = _changed_stages(dvc(project, "status").stdout)
+    # the stages that read the new frames or SfM, then at most the rest of the branch and
+    # the fan-in (it reads every video's outputs); never flipped's
+    readers = {"marker@upright", "mask@upright", "field@upright"}
+    assert readers <= left <= {f"{s}@upright" for s in PER_VIDEO} | set(FAN_IN), left
 
 
 def test_params_typo_fails_naming_key(project, repro):
@@ -360,15 +300,15 @@ def test_params_typo_fails_naming_key(project, repro):
     raw["sfm"]["overlapp"] = 3
     params.write_text(yaml.safe_dump(raw))
     try:
-        proc = _dvc(project, "repro", "--force", "-s", "sfm@flipped", check=False)
+        proc = dvc(project, "repro", "--force", "-s", "sfm@flipped", check=False)
         assert proc.returncode != 0
         assert "sfm.overlapp" in proc.stderr + proc.stdout
         assert "stage=sfm, video=flipped" in proc.stderr + proc.stdout
         assert not (project / "data/sfm/flipped").exists()  # no partial output
     finally:
         params.write_text(original)
-        _dvc(project, "checkout", "--force", "sfm@flipped")  # later tests read its outputs
-        _sh(project, "git", "checkout", "--", ".")  # its metrics (in git, not DVC's cache)
+        dvc(project, "checkout", "--force", "sfm@flipped")  # later tests read its outputs
+        sh(project, "git", "checkout", "--", ".")  # its metrics (in git, not DVC's cache)
 
 
 # --- masks, fields, partial meshes ---------------------------------------------------------
@@ -420,7 +360,7 @@ def _with_params(project: Path, edit) -> set[str]:
     edit(raw)
     params.write_text(yaml.safe_dump(raw))
     try:
-        status = json.loads(_dvc(project, "status", "--json").stdout or "{}")
+        status = json.loads(dvc(project, "status", "--json").stdout or "{}")
     finally:
         params.write_text(original)
     return {stage for stage, changes in status.items() if _params_changed(changes)}
