@@ -95,7 +95,6 @@ def geometric(demo):
                         "metrics": data / "metrics" / "mask" / "upright.json"}}  # fmt: skip
 
 
-
 @pytest.mark.parametrize("video", ["upright"])
 def test_geometric_masks_match_ground_truth(demo, geometric, video):
     ious = scores(REPO / "data/capture/ground_truth.json", demo[1][video],
