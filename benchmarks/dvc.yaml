@@ -118,8 +118,6 @@ stages:
       - stages/partial_mesh.py
       - stages/decimate.py
       - stages/texture.py
-      - stages/joint_field.py
-      - stages/field.py
       - pipeline/field
       - pipeline/mesh
       - pipeline/texture

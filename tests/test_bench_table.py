@@ -157,6 +157,21 @@ def test_bench_stage_deps_cover_the_code_it_imports(name):
     assert not missing, f"benchmarks/dvc.yaml stage {name} lacks deps: {missing}"
 
 
+@pytest.mark.parametrize("name", sorted(DVC_STAGES))
+def test_bench_stage_code_deps_are_all_imported(name):
+    """A code dep the stage never imports reruns it, and the stages after it, for nothing
+    when that file changes (tests/test_dvc_graph.py checks the same of the main graph)."""
+    files = project_files(f"benchmarks.stages.{name}")
+    unused = [
+        d for d in _body(name)["deps"]
+        if d.startswith(("pipeline/", "stages/", "benchmarks/stages", "benchmarks/b",
+                         "benchmarks/table_"))
+        and (d.endswith(".py") or any((REPO / d).rglob("*.py")))
+        and not any(p == REPO / d or REPO / d in p.parents for p in files)
+    ]  # fmt: skip
+    assert not unused, f"benchmarks/dvc.yaml stage {name} depends on unimported code: {unused}"
+
+
 # ---- end to end ----
 
 TINY = {"capture": {"width_px": 160, "height_px": 120, "fps": 2.0, "duration_s": 5.0,
