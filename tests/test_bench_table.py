@@ -20,6 +20,7 @@ from benchmarks.bench_params import BenchParams, load_bench_params
 from pipeline.errors import ParamsError
 from tests._shared import REPO
 from tests.test_dvc_graph import project_files as _project_files
+from tests.test_dvc_graph import unused_code_deps
 
 BENCH = REPO / "benchmarks"
 DVC_STAGES = yaml.safe_load((BENCH / "dvc.yaml").read_text())["stages"]
@@ -114,6 +115,10 @@ def test_committed_params_validate_and_bad_ones_fail(tmp_path):
 # `benchmarks` package) ----
 
 
+# the deps that name the project's code
+CODE_PREFIXES = ("pipeline/", "stages/", "benchmarks/stages", "benchmarks/b", "benchmarks/table_")
+
+
 def project_files(module: str) -> set[Path]:
     return _project_files(module, ("pipeline", "stages", "benchmarks"))
 
@@ -143,9 +148,7 @@ def test_bench_stage_command_matches_entry_point(name):
 
 @pytest.mark.parametrize("name", sorted(DVC_STAGES))
 def test_bench_stage_deps_cover_the_code_it_imports(name):
-    deps = [d for d in _body(name)["deps"] if d.startswith(("pipeline/", "stages/",
-                                                            "benchmarks/stages", "benchmarks/b",
-                                                            "benchmarks/table_"))]  # fmt: skip
+    deps = [d for d in _body(name)["deps"] if d.startswith(CODE_PREFIXES)]
     for dep in deps:
         assert (REPO / dep).exists(), f"{name}: dep {dep} does not exist"
     covered = [REPO / d for d in deps]
@@ -162,13 +165,7 @@ def test_bench_stage_code_deps_are_all_imported(name):
     """A code dep the stage never imports reruns it, and the stages after it, for nothing
     when that file changes (tests/test_dvc_graph.py checks the same of the main graph)."""
     files = project_files(f"benchmarks.stages.{name}")
-    unused = [
-        d for d in _body(name)["deps"]
-        if d.startswith(("pipeline/", "stages/", "benchmarks/stages", "benchmarks/b",
-                         "benchmarks/table_"))
-        and (d.endswith(".py") or any((REPO / d).rglob("*.py")))
-        and not any(p == REPO / d or REPO / d in p.parents for p in files)
-    ]  # fmt: skip
+    unused = unused_code_deps(_body(name)["deps"], CODE_PREFIXES, files)
     assert not unused, f"benchmarks/dvc.yaml stage {name} depends on unimported code: {unused}"
 
 

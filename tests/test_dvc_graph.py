@@ -103,16 +103,22 @@ def test_stage_deps_cover_the_code_it_imports(name):
     assert not missing, f"dvc.yaml stage {name} lacks deps: {missing}"
 
 
-@pytest.mark.parametrize("name", sorted(STAGES))
-def test_stage_code_deps_are_all_imported(name):
-    """A code dep the stage never imports reruns it for nothing when that file changes
-    (the synthetic renderer once rerun masks, fields and registration). Data deps under
-    pipeline/ (the report's viewer assets: no .py file) are not code."""
-    files = project_files(f"stages.{name}")
-    unused = [
-        d for d in _body(name)["deps"]
-        if d.startswith(("pipeline/", "stages/"))
+def unused_code_deps(deps: list[str], prefixes: tuple[str, ...], files: set[Path]) -> list[str]:
+    """The deps under ``prefixes`` holding code (a .py file, or a folder with one) that none
+    of ``files`` is or lies in. Data deps under pipeline/ (the report's viewer assets: no
+    .py file) are not code."""
+    return [
+        d for d in deps
+        if d.startswith(prefixes)
         and (d.endswith(".py") or any((REPO / d).rglob("*.py")))
         and not any(p == REPO / d or REPO / d in p.parents for p in files)
     ]  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(STAGES))
+def test_stage_code_deps_are_all_imported(name):
+    """A code dep the stage never imports reruns it for nothing when that file changes
+    (the synthetic renderer once rerun masks, fields and registration)."""
+    files = project_files(f"stages.{name}")
+    unused = unused_code_deps(_body(name)["deps"], ("pipeline/", "stages/"), files)
     assert not unused, f"dvc.yaml stage {name} depends on code it does not import: {unused}"
