@@ -41,8 +41,10 @@ VARIANTS = {
 }
 
 
-def make_project(root: Path, variant: str, capture: Path) -> None:
-    for rel in COPY:
+def copy_files(root: Path, rels: list[str]) -> None:
+    """Copy the repository's files and folders ``rels`` (those that exist) to ``root``,
+    at the same relative paths, without __pycache__ (also the DVC test's project copy)."""
+    for rel in rels:
         src, dst = REPO / rel, root / rel
         if not src.exists():
             continue
@@ -51,6 +53,10 @@ def make_project(root: Path, variant: str, capture: Path) -> None:
             shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
         else:
             shutil.copy2(src, dst)
+
+
+def make_project(root: Path, variant: str, capture: Path) -> None:
+    copy_files(root, COPY)
     shutil.copytree(capture, root / "data" / "capture")
     params = yaml.safe_load((root / "params.yaml").read_text())
     for section, values in VARIANTS[variant].items():

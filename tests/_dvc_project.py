@@ -6,14 +6,13 @@ session fixtures (one `dvc repro` serves every test that reads the pipeline's ou
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import yaml
 
-from tests._shared import REPO
+from benchmarks.bench_demo import copy_files
 
 VIDEOS = ("upright", "flipped")
 COPY = ["pyproject.toml", "dvc.yaml", "params.yaml", "pipeline", "stages", "data/capture",
@@ -61,15 +60,7 @@ def ran_stages(proc: subprocess.CompletedProcess) -> set[str]:
 def make_project(root: Path) -> Path:
     """Copy the project's code, params and demo capture to ``root`` with the test
     overrides; commit it to a fresh git repository (DVC experiments need one)."""
-    for rel in COPY:
-        src, dst = REPO / rel, root / rel
-        if not src.exists():
-            continue
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        if src.is_dir():
-            shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
-        else:
-            shutil.copy2(src, dst)
+    copy_files(root, COPY)
     params = yaml.safe_load((root / "params.yaml").read_text())
     params["field"].update(FIELD_OVERRIDES)
     for section, values in FAN_IN_OVERRIDES.items():
