@@ -67,16 +67,18 @@ def make_project(root: Path, variant: str, capture: Path) -> None:
         params["videos"] = {v: {"file": f"data/capture/{d['file']}"}
                             for v, d in gt["videos"].items()}  # fmt: skip
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    env = _env()
+    env = git_env()
     for cmd in (["git", "init", "-q"], ["git", "add", "-A"], ["git", "commit", "-qm", "copy"]):
         subprocess.run(cmd, cwd=root, env=env, check=True, capture_output=True)
 
 
-def _env() -> dict:
+def git_env() -> dict:
+    """The environment for git and DVC in a project copy: this Python's scripts first on
+    PATH, a commit identity if none is set, no DVC analytics (also the DVC test's)."""
     env = dict(os.environ)
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    for k, v in {"GIT_AUTHOR_NAME": "b", "GIT_AUTHOR_EMAIL": "b@b", "GIT_COMMITTER_NAME": "b",
-                 "GIT_COMMITTER_EMAIL": "b@b", "DVC_NO_ANALYTICS": "1"}.items():  # fmt: skip
+    for k, v in {"GIT_AUTHOR_NAME": "nm", "GIT_AUTHOR_EMAIL": "nm@nm", "GIT_COMMITTER_NAME": "nm",
+                 "GIT_COMMITTER_EMAIL": "nm@nm", "DVC_NO_ANALYTICS": "1"}.items():  # fmt: skip
         env.setdefault(k, v)
     return env
 
@@ -88,7 +90,7 @@ def timed_repro(root: Path) -> tuple[dict[str, float], float, int, list[str]]:
     starts: list[tuple[str, float]] = []
     tail: list[str] = []
     proc = subprocess.Popen(
-        [sys.executable, "-m", "dvc", "repro"], cwd=root, env=_env(),
+        [sys.executable, "-m", "dvc", "repro"], cwd=root, env=git_env(),
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     assert proc.stdout is not None

@@ -5,14 +5,13 @@ session fixtures (one `dvc repro` serves every test that reads the pipeline's ou
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import yaml
 
-from benchmarks.bench_demo import copy_files
+from benchmarks.bench_demo import copy_files, git_env
 
 VIDEOS = ("upright", "flipped")
 COPY = ["pyproject.toml", "dvc.yaml", "params.yaml", "pipeline", "stages", "data/capture",
@@ -29,15 +28,6 @@ N_EVAL = 8
 PER_VIDEO = ("frames", "sfm", "marker", "mask", "field", "partial_mesh")
 FAN_IN = ("scale", "register", "joint_field", "mesh", "decimate", "texture", "evaluate",
           "report")  # fmt: skip
-
-
-def git_env() -> dict:
-    env = dict(os.environ)
-    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    for k, v in {"GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
-                 "GIT_COMMITTER_EMAIL": "t@t", "DVC_NO_ANALYTICS": "1"}.items():  # fmt: skip
-        env.setdefault(k, v)
-    return env
 
 
 def sh(cwd: Path, *cmd: str, check: bool = True) -> subprocess.CompletedProcess:
