@@ -18,7 +18,7 @@ from pathlib import Path
 import yaml
 
 from pipeline.errors import NeuralMeshingError
-from pipeline.params import SECTIONS, parse_params
+from pipeline.params import parse_params, read_raw, validate_project
 
 
 def _apply_overrides(raw: dict, overrides: list[str]) -> dict:
@@ -65,8 +65,9 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
 
 def cmd_check_params(args: argparse.Namespace) -> None:
-    parse_params(_load_raw(args.params), *SECTIONS, source=str(args.params))
-    print(f"{args.params}: ok")
+    """What every stage checks first: all sections, the video ids, every input path."""
+    model = validate_project(read_raw(args.params), source=str(args.params))
+    print(f"{args.params}: ok ({len(model.videos)} video(s): {', '.join(model.videos)})")
 
 
 def cmd_select_box(args: argparse.Namespace) -> None:

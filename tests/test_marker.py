@@ -321,7 +321,8 @@ def test_stage_failure_leaves_no_outputs(tmp_path, checker):
         stage.main({"marker": MarkerParams(board=checker.board)}, ins, outs, "v")
     assert _leftovers(outs) == []
     # the command line: one clear error line naming stage and video, exit code 2
-    (tmp_path / "params.yaml").write_text("marker:\n  min_frames: 4\n")
+    (tmp_path / "params.yaml").write_text("videos: {v: {path: data/capture/upright.mp4}}\n"
+                                          "marker:\n  min_frames: 4\n")  # fmt: skip
     cmd = [sys.executable, "-m", "stages.marker", "--params", str(tmp_path / "params.yaml"),
            "--video", "v", "--in-frames", str(ins["frames"]), "--in-sfm", str(ins["sfm"]),
            "--out-marker", str(outs["marker"]), "--out-metrics", str(outs["metrics"])]  # fmt: skip

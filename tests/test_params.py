@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from pipeline.errors import ParamsError
-from pipeline.params import SECTIONS, load_params, parse_params
+from pipeline.params import SECTIONS, load_params, parse_params, validate_project
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -56,12 +56,36 @@ def test_a_bare_off_in_yaml_is_the_off_choice():
         parse_params({"register": {"feature_refine": True}}, "register")
 
 
-def test_stage_reads_only_its_section():
-    # a broken sfm section does not stop the frames stage from loading its own
-    raw = {"frames": {"fps": 2}, "sfm": {"matcher": "nope"}}
-    assert parse_params(raw, "frames")["frames"].fps == 2
-    with pytest.raises(ParamsError):
-        parse_params(raw, "sfm")
+def test_a_stage_validates_the_whole_file_first(tmp_path):
+    # a broken sfm section stops the frames stage too, which reads only its own
+    raw = yaml.safe_load((REPO / "params.yaml").read_text())
+    raw["frames"]["fps"] = 2
+    raw["sfm"]["matcher"] = "nope"
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    assert parse_params(raw, "frames")["frames"].fps == 2  # a section alone still parses
+    with pytest.raises(ParamsError, match="'sfm.matcher'"):
+        load_params(path, "frames")
+    del raw["videos"]
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ParamsError, match="no `videos` section"):
+        load_params(path, "frames")
+
+
+def test_every_input_path_must_exist(tmp_path):
+    raw = yaml.safe_load((REPO / "params.yaml").read_text())
+    assert validate_project(raw, root=REPO).videos["upright"].path
+    raw["videos"]["flipped"]["cameras"] = "cams/transforms.json"
+    (tmp_path / "cams").mkdir()
+    with pytest.raises(ParamsError) as info:
+        validate_project(raw, root=tmp_path)
+    msg = str(info.value)
+    assert "videos.upright.path: data/capture/upright.mp4" in msg  # every missing one, at once
+    assert "videos.flipped.cameras: cams/transforms.json" in msg
+    (tmp_path / "cams" / "transforms.json").write_text("{}")
+    with pytest.raises(ParamsError) as info:
+        validate_project(raw, root=tmp_path)
+    assert "cameras" not in str(info.value)
 
 
 def test_cli_typo_exits_nonzero_naming_key(tmp_path):

@@ -185,10 +185,8 @@ def test_stage_known_cameras_missing_frames_is_error(tmp_path, dtu_frames):
 def test_cli_known_cameras_and_error_exit(tmp_path, dtu_frames):
     npz = require_shared("real", "dtu_scan37", "cameras_sphere.npz")
     params = tmp_path / "params.yaml"
-    params.write_text(
-        f"videos:\n  dtu: {{path: x, cameras: {npz}}}\n  bad: {{path: x, "
-        f"cameras: {tmp_path / 'missing.json'}}}\nsfm: {{min_registered_ratio: 0.9}}\n"
-    )
+    dtu = f"dtu: {{path: {npz.parent / 'image_jpg'}, cameras: {npz}}}"
+    params.write_text(f"videos:\n  {dtu}\nsfm: {{min_registered_ratio: 0.9}}\n")
 
     def cli(video):
         args = {
@@ -207,6 +205,10 @@ def test_cli_known_cameras_and_error_exit(tmp_path, dtu_frames):
     assert ok.returncode == 0, ok.stderr
     assert read_json(tmp_path / "m" / "x.json")["n_registered"] == 49
     assert (tmp_path / "sfm" / "dtu" / "transforms.json").is_file()
+    # a missing cameras file is caught by the params check, naming the key
+    params.write_text(f"videos:\n  {dtu}\n  bad: {{path: {npz.parent / 'image_jpg'}, "
+                      f"cameras: {tmp_path / 'missing.json'}}}\n")  # fmt: skip
     bad = cli("bad")
+    assert "videos.bad.cameras" in bad.stderr
     assert bad.returncode == 2 and "stage=sfm, video=bad" in bad.stderr
     assert "missing.json" in bad.stderr and not (tmp_path / "sfm" / "bad").exists()

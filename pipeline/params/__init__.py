@@ -1,8 +1,10 @@
 """params.yaml, validated: one pydantic model per section, unknown keys are errors.
 
-Each stage loads only the sections it uses (``load_params(path, "frames", ...)``),
-and dvc.yaml lists exactly those keys as the stage's params, so DVC reruns a
-stage only when something it reads changed. The sections' models live in ``capture``
+Every stage validates the whole file before it does any work (``load_params``: every
+section, every video id, every input path), so a typo anywhere fails the first stage
+that runs, in seconds; it then uses only the sections it asks for, and dvc.yaml lists
+exactly those keys as the stage's params, so DVC reruns a stage only when something it
+reads changed. The sections' models live in ``capture``
 (frames, sfm, marker, mask, synth), ``field`` (field, bounds, partial_mesh, joint_field)
 and ``fanin`` (scale, register, mesh, decimate, texture, eval); this module holds the
 whole file's model and the loaders.
@@ -10,6 +12,7 @@ whole file's model and the loaders.
 
 from __future__ import annotations
 
+import difflib
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +52,8 @@ __all__ = [
     "FramesParams", "JointFieldParams", "MarkerParams", "MaskBox", "MaskParams",
     "MeshParams", "PartialMeshParams", "PipelineParams", "PointPair", "RegisterParams",
     "SECTIONS", "ScaleParams", "Section", "SfmParams", "SynthParams", "TextureParams",
-    "VIDEO_ID", "VideoParams", "load_params", "parse_params",
+    "VIDEO_ID", "VideoParams", "load_params", "missing_inputs", "parse_params", "read_raw",
+    "validate_project",
 ]  # fmt: skip
 
 
@@ -79,8 +83,9 @@ class PipelineParams(Section):
         if not videos:
             raise ValueError("list at least one video")
         for vid in videos:
-            if not VIDEO_ID.match(vid):
-                raise ValueError(f"video id {vid!r} must match [A-Za-z0-9_-]+")
+            if not VIDEO_ID.fullmatch(vid):
+                raise ValueError(f"video id {vid!r} must match {VIDEO_ID.pattern} (letters, "
+                                 "digits, _ and -; it names folders and DVC stages): rename it")
         return videos
 
 
@@ -106,19 +111,24 @@ def _allowed_at(loc: tuple) -> list[str]:
 
 
 def _format(err: ValidationError, source: str) -> str:
+    """Every problem on one line: the stage's error is a single line."""
     lines = []
     for e in err.errors():
         key = ".".join(str(p) for p in e["loc"])
         if e["type"] == "extra_forbidden":
-            allowed = ", ".join(_allowed_at(e["loc"]))
-            lines.append(f"{source}: unknown key '{key}' (allowed here: {allowed})")
+            names = _allowed_at(e["loc"])
+            close = difflib.get_close_matches(str(e["loc"][-1]), names, n=1)
+            hint = f"did you mean '{close[0]}'? " if close else ""
+            lines.append(f"{source}: unknown key '{key}' ({hint}allowed here: {', '.join(names)})")
+        elif isinstance(e.get("input"), dict):  # a whole section: its message says what
+            lines.append(f"{source}: '{key}': {e['msg']}")
         else:
             lines.append(f"{source}: '{key}': {e['msg']} (got {e.get('input')!r})")
-    return "\n".join(lines)
+    return "; ".join(lines)
 
 
 def parse_params(raw: dict, *sections: str, source: str = "params.yaml") -> dict[str, Any]:
-    """Validate the named sections of an already-loaded params dict."""
+    """Validate the named sections of an already-loaded params dict (and no others)."""
     if not isinstance(raw, dict):
         raise ParamsError(f"{source}: top level must be a mapping")
     unknown = sorted(set(raw) - set(SECTIONS))
@@ -140,12 +150,55 @@ def parse_params(raw: dict, *sections: str, source: str = "params.yaml") -> dict
     return {s: getattr(model, s) for s in sections}
 
 
-def load_params(path: str | Path, *sections: str) -> dict[str, Any]:
+# Inputs a video entry names: each must exist before any stage works on the capture.
+INPUT_FIELDS = ("path", "cameras", "masks")
+
+
+def missing_inputs(videos: dict[str, VideoParams], root: Path) -> list[str]:
+    """``videos.<id>.<field>: <path>`` for every named input that does not exist under ``root``."""
+    missing = []
+    for vid, video in videos.items():
+        for name in INPUT_FIELDS:
+            value = getattr(video, name, None)
+            if isinstance(value, str) and not (root / value).exists():
+                missing.append(f"videos.{vid}.{name}: {value}")
+    return missing
+
+
+def validate_project(raw: dict, source: str = "params.yaml",
+                     root: str | Path | None = None) -> PipelineParams:  # fmt: skip
+    """The whole params file: every section, every video id, every input path (under ``root``,
+    default the working directory, where DVC runs the stages)."""
+    if not isinstance(raw, dict):
+        raise ParamsError(f"{source}: top level must be a mapping")
+    if "videos" not in raw:
+        raise ParamsError(f"{source}: no `videos` section: list the capture's videos (id -> "
+                          "path), e.g. videos: {upright: {path: data/capture/upright.mp4}}")
+    parse_params(raw, *SECTIONS, source=source)
+    model = PipelineParams.model_validate(raw)
+    root = Path.cwd() if root is None else Path(root)
+    missing = missing_inputs(model.videos, root)
+    if missing:
+        raise ParamsError(f"{source}: input(s) not found (relative to {root}): "
+                          f"{'; '.join(missing)}: fix the path(s) or remove the video")  # fmt: skip
+    return model
+
+
+def read_raw(path: str | Path) -> dict:
     path = Path(path)
     try:
-        raw = yaml.safe_load(path.read_text()) or {}
+        return yaml.safe_load(path.read_text()) or {}
     except FileNotFoundError:
         raise ParamsError(f"params file {path} not found") from None
     except yaml.YAMLError as err:
-        raise ParamsError(f"{path}: not valid YAML: {err}") from None
-    return parse_params(raw, *sections, source=str(path))
+        where = " ".join(str(err).split())
+        raise ParamsError(f"{path}: not valid YAML: {where}") from None
+
+
+def load_params(path: str | Path, *sections: str) -> dict[str, Any]:
+    """The named sections, after the whole file has been validated (``validate_project``)."""
+    model = validate_project(read_raw(path), source=str(path))
+    for s in sections:
+        if s not in SECTIONS:
+            raise ValueError(f"no params section {s!r}")
+    return {s: getattr(model, s) for s in sections}

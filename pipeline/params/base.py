@@ -6,7 +6,7 @@ import re
 
 from pydantic import BaseModel, ConfigDict
 
-VIDEO_ID = re.compile(r"^[A-Za-z0-9_-]+$")
+VIDEO_ID = re.compile(r"[A-Za-z0-9_-]+")  # use with fullmatch
 
 
 class Section(BaseModel):
