@@ -9,10 +9,12 @@
 Frames used: kept, registered, with a usable mask. Cameras go to the board frame in
 metres with the marker's ``world_from_sfm`` (SfM units when the video is unscaled).
 The object's region (visual hull -> unit sphere, occupancy init) comes from
-pipeline/field/bounds.py. Training checkpoints every ``--checkpoint-every`` steps
-into ``--work`` (outside DVC's outputs), keyed by a hash of everything the result
-depends on, so a killed ``dvc repro`` continues where it stopped and ends with the
-same weights as an uninterrupted run. Writes ``<out-field>/{model.pt, field.json}``,
+pipeline/field/bounds.py. Training checkpoints every ``--checkpoint-every`` steps or
+``CHECKPOINT_EVERY_S`` seconds, whichever comes first, into ``--work`` (outside DVC's
+outputs), keyed by a hash of everything the result depends on, so a killed ``dvc
+repro`` continues where it stopped (saying so) and ends with the same weights as an
+uninterrupted run; the metrics count this run's steps (``steps_run``,
+``resumed_from_step``). Writes ``<out-field>/{model.pt, field.json}``,
 the training log CSV (``dvc plots``) and the metrics JSON, all or nothing.
 """
 
@@ -34,11 +36,12 @@ import torch
 
 from pipeline.field.bounds import ObjectBounds, object_bounds
 from pipeline.field.config import config_dict, resolve_preset
+from pipeline.field.progress import CHECKPOINT_EVERY_S
 from pipeline.field.train import train_field
 from pipeline.field.views import TrainView
 from pipeline.io.atomic import atomic_file, write_json
 from pipeline.io.field import hull_state, load_checkpoint, save_checkpoint, write_field
-from pipeline.io.views import load_views
+from pipeline.io.views import load_views, read_board_frame
 from pipeline.params import BoundsParams, FieldParams, load_params
 from stages._common import run_stage, split_paths, stage_parser
 
@@ -118,21 +121,6 @@ def open_work(work: Path, key: str) -> dict | None:
     return None
 
 
-def with_s_per_step(rows: list[dict]) -> list[dict]:
-    """Rows with ``s_per_step`` from the cumulative ``time_s`` when the log lacks it
-    (``time_s`` restarts at a resume: then the row's own time over its steps)."""
-    out, prev_step, prev_t = [], 0, 0.0
-    for r in rows:
-        r = dict(r)
-        t, step = r.get("time_s"), int(r["step"])
-        if "s_per_step" not in r and isinstance(t, (int, float)) and step > prev_step:
-            dt = t - prev_t if t >= prev_t else t
-            r["s_per_step"] = round(dt / (step - prev_step), 5)
-        prev_step, prev_t = step, float(t) if isinstance(t, (int, float)) else prev_t
-        out.append(r)
-    return out
-
-
 def log_csv(rows: list[dict]) -> str:
     """The training log as CSV: step first, then the other numeric columns."""
     keys = ["step", "loss", "psnr", "s_per_step"]
@@ -158,6 +146,7 @@ def main(
     video: str,
     *,
     checkpoint_every: int = CHECKPOINT_EVERY,
+    checkpoint_every_s: float = CHECKPOINT_EVERY_S,
     after_checkpoint: Callable[[dict], None] | None = None,
 ) -> None:
     """``after_checkpoint`` runs after each checkpoint is on disk (tests simulate kills)."""
@@ -167,9 +156,10 @@ def main(
                                      Path(inputs["marker"]), Path(inputs["masks"]))  # fmt: skip
     for v in views:
         v.video = video
+    board_frame = read_board_frame(Path(inputs["marker"]))  # metric cameras: their own axes
     cfg = resolve_preset(field)
     bounds = object_bounds([v.mask for v in views], cams.intrinsics, cams.cam_from_world,
-                           bounds_params, board_frame=scaled,
+                           bounds_params, board_frame=board_frame,
                            occupancy_resolution=cfg.occupancy_resolution)  # fmt: skip
     work = Path(inputs.get("work") or DEFAULT_WORK / video)
     key = cache_key(views, field, bounds_params, start=bounds_start(bounds))
@@ -184,23 +174,25 @@ def main(
     result = train_field(
         views, bounds.unit_from_world, field, occupancy_init=bounds.occupancy,
         device=field.device, resume=resume, checkpoint_every=checkpoint_every,
-        on_checkpoint=on_checkpoint,
+        checkpoint_every_s=checkpoint_every_s, on_checkpoint=on_checkpoint,
     )  # fmt: skip
     train_s = time.perf_counter() - t_train
     save_checkpoint(work / CHECKPOINT, result.state)  # a rerun of a finished run is instant
     write_outputs(outputs, result, bounds, cfg_dict=config_dict(cfg), field=field, views=views,
-                  scaled=scaled, video=video, key=key, resumed=resume is not None,
-                  times={"train": train_s, "stage": time.perf_counter() - t0})  # fmt: skip
+                  scaled=scaled, video=video, key=key,
+                  times={"train": train_s, "stage": time.perf_counter() - t0},
+                  extra_info={"board_frame": board_frame})  # fmt: skip
 
 
 def write_outputs(outputs, result, bounds: ObjectBounds, *, cfg_dict, field: FieldParams,
-                  views, scaled, video, key, resumed, times,
+                  views, scaled, video, key, times,
                   extra_info: dict | None = None,
                   extra_metrics: dict | None = None) -> None:  # fmt: skip
-    rows = with_s_per_step(result.log)
+    rows = result.log
     steps = int(rows[-1]["step"]) if rows else int(cfg_dict["steps"])
+    s_per_step = None if result.s_per_step is None else round(result.s_per_step, 5)
     final = {"loss": _final(rows, "loss"), "psnr": _final(rows, "psnr"),
-             "s_per_step": _final(rows, "s_per_step", n=len(rows) or 1)}  # fmt: skip
+             "s_per_step": s_per_step}  # this process's steps only (not the resumed ones)
     info = {
         "video": video,
         "unit_from_world": np.asarray(result.unit_from_world).tolist(),
@@ -226,7 +218,9 @@ def write_outputs(outputs, result, bounds: ObjectBounds, *, cfg_dict, field: Fie
     metrics = {
         "video": video, "n_views": len(views), "steps": steps, **final,
         "train_s": round(times["train"], 2), "stage_s": round(times["stage"], 2),
-        "resumed": resumed, "units": "m" if scaled else "sfm", "radius": bounds.radius,
+        "resumed": result.resumed_from_step is not None,
+        "resumed_from_step": result.resumed_from_step, "steps_run": result.steps_run,
+        "units": "m" if scaled else "sfm", "radius": bounds.radius,
         "hull_extents": [float(e) for e in bounds.hull_hi - bounds.hull_lo],
         **(extra_metrics or {}),
     }  # fmt: skip
@@ -241,8 +235,10 @@ def write_outputs(outputs, result, bounds: ObjectBounds, *, cfg_dict, field: Fie
         out_log.unlink(missing_ok=True)
         raise
     psnr = "n/a" if final["psnr"] is None else f"{final['psnr']:.2f} dB"
-    print(f"field[{video}]: {len(views)} views, {steps} steps in {times['train']:.0f} s, "
-          f"training PSNR {psnr}", file=sys.stderr)  # fmt: skip
+    resumed = ("" if result.resumed_from_step is None
+               else f" (resumed from step {result.resumed_from_step} of {steps})")
+    print(f"field[{video}]: {len(views)} views, {result.steps_run} steps{resumed} in "
+          f"{times['train']:.0f} s, training PSNR {psnr}", file=sys.stderr)  # fmt: skip
 
 
 def cli(argv: list[str] | None = None) -> int:

@@ -26,7 +26,7 @@ from pipeline.hull import VoxelGrid, render_silhouette
 from pipeline.io.atomic import read_json
 from pipeline.io.capture import read_ground_truth
 from pipeline.io.dtu import read_idr_scan, unit_sphere
-from pipeline.io.field import hull_of, read_field, read_ply
+from pipeline.io.field import hull_of, load_checkpoint, read_field, read_ply
 from pipeline.params import BoundsParams, FieldParams, PartialMeshParams, load_params
 from stages import field as field_stage
 from stages import partial_mesh as mesh_stage
@@ -144,8 +144,8 @@ def _outputs(root, tag: str) -> dict:
 def _run_field(ws, tag: str, **kw) -> dict:
     outputs = _outputs(ws.root, tag)
     inputs = {**ws.inputs, "work": ws.root / f"work/{tag}"}
-    field_stage.main({"field": FIELD, "bounds": BOUNDS}, inputs, outputs, "upright",
-                     checkpoint_every=10, **kw)  # fmt: skip
+    kw = {"checkpoint_every": 10, **kw}
+    field_stage.main({"field": FIELD, "bounds": BOUNDS}, inputs, outputs, "upright", **kw)
     return outputs
 
 
@@ -203,7 +203,8 @@ def test_field_stage_without_usable_masks_fails_cleanly(demo, tmp_path, capsys):
     ws = build_workspace(demo, "upright", tmp_path, max_side_px=160, every=8,
                          unusable=set(range(1000)))  # fmt: skip
     params = tmp_path / "params.yaml"
-    params.write_text("field:\n  preset: quick\nbounds: {}\n")
+    params.write_text("videos: {upright: {path: data/capture/upright.mp4}}\n"
+                      "field:\n  preset: quick\nbounds: {}\n")  # fmt: skip
     outs = _outputs(tmp_path, "bad")
     argv = ["--params", str(params), "--video", "upright", "--work", str(tmp_path / "work")]
     argv += [f"--in-{k}={v}" for k, v in ws.inputs.items()]
@@ -218,7 +219,7 @@ class _Killed(Exception):
     pass
 
 
-def test_resume_after_kill_gives_identical_weights(workspace, trained):
+def test_resume_after_kill_gives_identical_weights(workspace, trained, capsys):
     def kill_at_20(state: dict) -> None:
         if state["step"] == 20:
             raise _Killed
@@ -227,8 +228,13 @@ def test_resume_after_kill_gives_identical_weights(workspace, trained):
         _run_field(workspace, "resumed", after_checkpoint=kill_at_20)
     outs = _outputs(workspace.root, "resumed")
     assert not any(p.exists() for p in outs.values())  # all or nothing
+    capsys.readouterr()
     _run_field(workspace, "resumed")
-    assert read_json(outs["metrics"])["resumed"]
+    assert "field: resumed from step 20 (of 40)" in capsys.readouterr().err.splitlines()
+    m, m_full = read_json(outs["metrics"]), read_json(trained["metrics"])
+    assert m["resumed"] and m["resumed_from_step"] == 20 and m["steps_run"] == 20
+    assert m["steps"] == m_full["steps"] == FIELD.steps and m["s_per_step"] > 0
+    assert m_full["resumed_from_step"] is None and m_full["steps_run"] == FIELD.steps
     a, _ = read_field(trained["field"])
     b, _ = read_field(outs["field"])
     assert a["model"].keys() == b["model"].keys()
@@ -237,6 +243,19 @@ def test_resume_after_kill_gives_identical_weights(workspace, trained):
     with open(trained["log"]) as fa, open(outs["log"]) as fb:
         la, lb = list(csv.DictReader(fa)), list(csv.DictReader(fb))
     assert [r["loss"] for r in la] == [r["loss"] for r in lb]
+
+
+def test_checkpoint_by_time_before_the_step_interval(workspace):
+    def kill(state: dict) -> None:
+        raise _Killed
+
+    with pytest.raises(_Killed):  # every step takes longer than the interval
+        _run_field(workspace, "timed", checkpoint_every=1000, checkpoint_every_s=1e-9,
+                   after_checkpoint=kill)  # fmt: skip
+    work = workspace.root / "work/timed"
+    assert load_checkpoint(work / field_stage.CHECKPOINT)["step"] == 1
+    assert sorted(p.name for p in work.iterdir()) == sorted([field_stage.CHECKPOINT,
+                                                             field_stage.KEY_FILE])  # fmt: skip
 
 
 def test_work_dir_is_keyed_by_inputs(tmp_path):

@@ -12,16 +12,13 @@ mean over the grid).
 
 from __future__ import annotations
 
-import sys
-import time
-
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from pipeline.field.config import FieldConfig, resolve_preset
 from pipeline.field.density import DensityField
 from pipeline.field.losses import losses, rgba_sums
+from pipeline.field.progress import PROGRESS_EVERY_S, Progress, run_steps
 from pipeline.field.render import OccupancyGrid, composite, march
 from pipeline.field.train import (
     TrainResult,
@@ -150,32 +147,22 @@ def train_density_field(
     occupancy_init: np.ndarray | None = None,
     device: str = "auto",
     progress: bool = True,
+    progress_every_s: float = PROGRESS_EVERY_S,
 ) -> TrainResult:
     """Train a DensityField on ``views`` (world = metres) normalised by ``unit_from_world``.
 
     ``cfg`` and ``occupancy_init`` as ``train_field`` (the same presets and schedules;
     the SDF-only settings, eikonal_weight, inv_s_end, cos_anneal_steps, init_*,
     hull_init_steps and compile, are unused). ``occupancy_init`` bounds where samples
-    are taken. Same seed, same device -> the same weights."""
+    are taken. Same seed, same device -> the same weights. Progress as ``train_field``'s
+    (no checkpoints: nothing resumes a density field)."""
     fc = cfg if isinstance(cfg, FieldConfig) else resolve_preset(cfg)
     seed = 0 if isinstance(cfg, FieldConfig) else cfg.seed
     dev = pick_device(device if device != "auto" else getattr(cfg, "device", "auto"))
     unit_from_world = np.asarray(unit_from_world, float)
     with flushed_denormals():
         tr = _DensityTrainer(views, unit_from_world, fc, seed, dev, occupancy_init)
-        bar = tqdm(total=fc.steps, disable=None if progress else True, file=sys.stderr,
-                   desc="density field", dynamic_ncols=True)  # fmt: skip
-        t0 = time.perf_counter()
-        while tr.step < fc.steps:
-            row = tr.train_step()
-            bar.update(1)
-            if tr.step % fc.log_every == 0 or tr.step == fc.steps:
-                row = {"step": tr.step, **row, "lr": fc.lr * lr_factor(tr.step - 1, fc),
-                       "levels": tr.model.encoding.n_active,
-                       "time_s": round(time.perf_counter() - t0, 3)}  # fmt: skip
-                tr.log.append(row)
-                bar.set_postfix(loss=f"{row['loss']:.4f}", psnr=f"{row['psnr']:.2f}",
-                                occ=f"{row['occupied']:.3f}")  # fmt: skip
-        bar.close()
+        run_steps(tr, Progress("density field", fc.steps, enabled=progress,
+                               every_s=progress_every_s))  # fmt: skip
     tr.model.eval()
     return TrainResult(tr.model, unit_from_world, tr.log, tr.state(), tr.grid)

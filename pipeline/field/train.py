@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
-import sys
 import time
 import warnings
 from collections.abc import Callable
@@ -19,7 +18,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from pipeline.errors import InputError, ReconstructionError
 from pipeline.field.config import FieldConfig, config_dict, resolve_preset
@@ -27,6 +25,7 @@ from pipeline.field.hull_init import fit_to_hull, strict_hull
 from pipeline.field.losses import losses, rgba_sums, with_diffuse_term
 from pipeline.field.model import NeuSField
 from pipeline.field.poses import VideoPoses, linearised_sdf
+from pipeline.field.progress import CHECKPOINT_EVERY_S, PROGRESS_EVERY_S, Progress, run_steps
 from pipeline.field.render import (
     OccupancyGrid,
     composite,
@@ -54,6 +53,9 @@ class TrainResult:
     # per video (pose refinement, several videos only): [4, 4] rigid in metres,
     # world_from_cam' = C world_from_cam; empty when off
     video_corrections: dict[str, np.ndarray] = field(default_factory=dict)
+    resumed_from_step: int | None = None  # the checkpoint's step; None: trained from scratch
+    steps_run: int = 0  # in this process (not the resumed ones)
+    s_per_step: float | None = None  # this process's training loop over steps_run
 
 
 def pick_device(device: str) -> torch.device:
@@ -326,8 +328,11 @@ def train_field(
     resume: dict | None = None,
     init_model_state: dict | None = None,
     checkpoint_every: int = 0,
+    checkpoint_every_s: float = CHECKPOINT_EVERY_S,
     on_checkpoint: Callable[[dict], None] | None = None,
     progress: bool = True,
+    progress_every_s: float = PROGRESS_EVERY_S,
+    clock: Callable[[], float] = time.perf_counter,
 ) -> TrainResult:
     """Train a NeuSField on ``views`` (world = metres) normalised by ``unit_from_world``.
 
@@ -336,12 +341,26 @@ def train_field(
     bounds where samples are taken and, carved strictly with the views' masks, is the
     shape the SDF is fitted to before rendering starts (``hull_init_steps``; not when
     resuming or warm-starting from ``init_model_state``). ``device="auto"`` defers to
-    cfg.device. ``on_checkpoint`` gets the full state every ``checkpoint_every`` steps;
-    pass one back as ``resume`` to continue (same views and settings).
+    cfg.device. ``on_checkpoint`` gets the full state every ``checkpoint_every`` steps
+    or ``checkpoint_every_s`` seconds of training (0: never), whichever comes first;
+    pass one back as ``resume`` to continue (same views and settings; a line on stderr
+    says so). Progress (``progress``): a bar on a terminal, else a line every
+    ``progress_every_s``; ``clock`` times both (see pipeline/field/progress.py).
     """
     with flushed_denormals():
-        return _train(views, unit_from_world, cfg, occupancy_init, device, resume,
-                      init_model_state, checkpoint_every, on_checkpoint, progress)  # fmt: skip
+        tr = _start(views, unit_from_world, cfg, occupancy_init, device, resume,
+                    init_model_state)  # fmt: skip
+        prog = Progress("field", tr.cfg.steps, tr.step, enabled=progress,
+                        every_s=progress_every_s, checkpoint_every=checkpoint_every,
+                        checkpoint_every_s=checkpoint_every_s, clock=clock)  # fmt: skip
+        if resume is not None:
+            prog.say(f"resumed from step {tr.step} (of {tr.cfg.steps})")
+        run_steps(tr, prog, on_checkpoint)
+        tr.model.eval()
+        uw = np.asarray(unit_from_world, float)
+        return TrainResult(tr.model, uw, tr.log, tr.state(), tr.grid, tr.video_corrections(uw),
+                           resumed_from_step=None if resume is None else prog.start_step,
+                           steps_run=prog.steps_run, s_per_step=prog.s_per_step)  # fmt: skip
 
 
 @contextlib.contextmanager
@@ -357,38 +376,20 @@ def flushed_denormals():
         torch.set_flush_denormal(False)
 
 
-def _train(views, unit_from_world, cfg, occupancy_init, device, resume, init_model_state,
-           checkpoint_every, on_checkpoint, progress) -> TrainResult:  # fmt: skip
+def _start(views, unit_from_world, cfg, occupancy_init, device, resume,
+           init_model_state) -> _Trainer:  # fmt: skip
+    """The trainer at its first step to run: resumed, warm-started or fitted to the hull."""
     fc = cfg if isinstance(cfg, FieldConfig) else resolve_preset(cfg)
     seed = 0 if isinstance(cfg, FieldConfig) else cfg.seed
     dev = pick_device(device if device != "auto" else getattr(cfg, "device", "auto"))
-    unit_from_world = np.asarray(unit_from_world, float)
-    tr = _Trainer(views, unit_from_world, fc, seed, dev, occupancy_init)
+    tr = _Trainer(views, np.asarray(unit_from_world, float), fc, seed, dev, occupancy_init)
     if init_model_state is not None:
         tr.model.load_state_dict(with_video_codes(init_model_state, tr.model.n_videos))
     if resume is not None:
         tr.load(resume)
     elif init_model_state is None and occupancy_init is not None:
         tr.fit_hull()
-    bar = tqdm(total=fc.steps, initial=tr.step, disable=None if progress else True,
-               file=sys.stderr, desc="field", dynamic_ncols=True)  # fmt: skip
-    t0 = time.perf_counter()
-    while tr.step < fc.steps:
-        row = tr.train_step()
-        bar.update(1)
-        if tr.step % fc.log_every == 0 or tr.step == fc.steps:
-            row = {"step": tr.step, **row, "lr": fc.lr * lr_factor(tr.step - 1, fc),
-                   "levels": tr.model.encoding.n_active,
-                   "time_s": round(time.perf_counter() - t0, 3)}  # fmt: skip
-            tr.log.append(row)
-            bar.set_postfix(loss=f"{row['loss']:.4f}", psnr=f"{row['psnr']:.2f}",
-                            s=f"{row['s']:.0f}")  # fmt: skip
-        if checkpoint_every and on_checkpoint and tr.step % checkpoint_every == 0:
-            on_checkpoint(tr.state())
-    bar.close()
-    tr.model.eval()
-    return TrainResult(tr.model, unit_from_world, tr.log, tr.state(), tr.grid,
-                       tr.video_corrections(unit_from_world))
+    return tr
 
 
 def with_video_codes(state: dict, n_videos: int) -> dict:
