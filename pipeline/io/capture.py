@@ -2,7 +2,8 @@
 
 Layout of ``out_dir``::
 
-    <video_id>.mp4                      one video per placement
+    <video_id>.mp4                      one video per placement (rotation tag:
+                                        synth.rotate_metadata_deg; GT of the upright frames)
     masks/<video_id>/frame_%06d.png     exact object masks, 0/255, index = video frame
     object/object.obj (+ .mtl, .png)    the object mesh in the object frame (metres)
     ground_truth.json                   schema ``neuralmeshing.ground_truth/1``
@@ -25,17 +26,13 @@ from pipeline.cameras import CameraSet, Intrinsics
 from pipeline.errors import InputError
 from pipeline.io.atomic import atomic_dir, read_json, write_json
 from pipeline.io.mesh import read_obj, write_obj
+from pipeline.io.video_write import VideoSink
 from pipeline.params import BoardParams, SynthParams
 from pipeline.synth.capture import n_frames, plan_capture, render_video
 from pipeline.synth.scene import PROCEDURAL, TexturedMesh, object_from_mesh_transform
 
 SCHEMA = "neuralmeshing.ground_truth/1"
 MESH_FILE = "object/object.obj"
-# OpenCV's FFmpeg writer: 'mp4v' is MPEG-4 Part 2 with a fixed quantiser (this backend
-# ignores the bitrate and quality properties), ~30 dB PSNR on the busy table texture;
-# 'FFV1' in the same .mp4 container is lossless (~5x larger, ~4x slower to encode).
-# H.264 has no software encoder in the wheel. Numbers: tests/test_synth.py.
-FOURCC = {"mp4v": "mp4v", "vp9": "vp09", "ffv1": "FFV1"}
 
 
 def mask_name(index: int) -> str:
@@ -55,13 +52,6 @@ def load_object(synth: SynthParams) -> tuple[TexturedMesh, np.ndarray]:
     object_from_mesh = object_from_mesh_transform(source.vertices, synth.object_scale,
                                                   synth.object_up)  # fmt: skip
     return source.transformed(object_from_mesh), object_from_mesh
-
-
-def _writer(path: Path, codec: str, fps: float, size: tuple[int, int]) -> cv2.VideoWriter:
-    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*FOURCC[codec]), fps, size)
-    if not w.isOpened():
-        raise InputError(f"OpenCV cannot write {codec} video {path}: is FFmpeg support missing?")
-    return w
 
 
 def write_capture(
@@ -86,18 +76,19 @@ def write_capture(
         for video in plan.videos:
             vid = video.video_id
             (tmp / "masks" / vid).mkdir(parents=True)
-            writer = _writer(
-                tmp / f"{vid}.mp4", synth.video_codec, synth.fps, (intr.width, intr.height)
-            )
+            sink = VideoSink(tmp / f"{vid}.mp4", synth.video_codec, synth.fps,
+                             (intr.width, intr.height), synth.rotate_metadata_deg,
+                             synth.bitrate_kbps)  # fmt: skip
             frames = tqdm(render_video(plan, video, synth), total=n_frames(synth),
                           desc=f"synth {vid}", unit="frame", disable=not progress)  # fmt: skip
             try:
                 for i, res in frames:
-                    writer.write(np.ascontiguousarray(res.rgb[..., ::-1]))
+                    sink.write(res.rgb)
                     cv2.imwrite(str(tmp / "masks" / vid / mask_name(i)),
                                 res.mask.astype(np.uint8) * 255)  # fmt: skip
             finally:
-                writer.release()
+                sink.close()
+            sink.finish()
             videos[vid] = {
                 "file": f"{vid}.mp4",
                 "placement": video.placement,
@@ -110,6 +101,7 @@ def write_capture(
                         "time_s": float(t),
                         "world_from_cam": video.world_from_cam[i],
                         "exposure_gain": video.gain(i),
+                        "white_balance": video.white_balance[i],
                     }
                     for i, t in enumerate(video.times_s)
                 ],
@@ -138,6 +130,7 @@ class VideoGT:
     times_s: np.ndarray  # [N]
     world_from_cam: np.ndarray  # [N, 4, 4]
     exposure_gain: np.ndarray  # [N] multiplicative exposure of each frame (1: none)
+    white_balance: np.ndarray  # [N, 3] per-channel gain of each frame (ones: no drift)
 
     @property
     def cam_from_world(self) -> np.ndarray:  # [N, 4, 4]
@@ -195,6 +188,7 @@ def read_ground_truth(path: str | Path) -> GroundTruth:
             np.array([f["time_s"] for f in frames], float),
             np.array([f["world_from_cam"] for f in frames], float).reshape(-1, 4, 4),
             np.array([f.get("exposure_gain", 1.0) for f in frames], float),
+            np.array([f.get("white_balance", [1.0] * 3) for f in frames], float).reshape(-1, 3),
         )  # fmt: skip
     obj = d["object"]
     return GroundTruth(

@@ -2,7 +2,10 @@
 
 Pure library: meshes and parameters in, poses and frames out (pipeline.io.capture
 writes the videos, masks and ground_truth.json). Everything is drawn from
-``SynthParams.seed``; video k uses the generator ``default_rng([seed, k])``.
+``SynthParams.seed``; video k uses the generator ``default_rng([seed, k])`` (its draws
+for the newer knobs come after the older ones, so their defaults keep older captures)
+and ``default_rng([seed, k, 23])`` for its props. What is not rendered faithfully:
+:mod:`pipeline.synth`.
 """
 
 from __future__ import annotations
@@ -18,6 +21,9 @@ from pipeline.errors import ParamsError
 from pipeline.geometry import transform_points
 from pipeline.params import BoardParams, SynthParams
 from pipeline.render.texels import to_uint8
+from pipeline.synth.aim import hide_board
+from pipeline.synth.light import Lighting
+from pipeline.synth.props import place_props
 from pipeline.synth.render import Renderer, RenderResult
 from pipeline.synth.scene import TexturedMesh, place_object, scene_center
 from pipeline.synth.trajectory import OrbitPath, SmoothNoise
@@ -36,10 +42,20 @@ class VideoPlan:
     path: OrbitPath
     exposure: SmoothNoise  # gain(t) = 1 + exposure_jitter * exposure(t)
     exposure_jitter: float
+    lighting: Lighting
+    white_balance: np.ndarray  # [N, 3] per-channel gain of each frame (ones: no drift)
+    props: list[TexturedMesh]  # distractors in world coordinates
 
     def gain(self, i: int) -> float:
         """Multiplicative exposure of frame i (1 without exposure_jitter)."""
         return 1.0 + self.exposure_jitter * float(self.exposure(self.times_s[i : i + 1])[0, 0])
+
+
+def white_balance(drift: float, times_s: np.ndarray, noise: SmoothNoise) -> np.ndarray:
+    """[N, 3] gains (1 + d w, 1, 1 - d w): w a smooth drift scaled to reach +-1."""
+    w = noise(times_s)[:, 0]
+    w = w / max(float(np.abs(w).max()), 1e-12)
+    return np.stack([1 + drift * w, np.ones_like(w), 1 - drift * w], -1)
 
 
 @dataclass
@@ -101,14 +117,23 @@ def plan_capture(
     videos = []
     for k, (vid, placement) in enumerate(zip(ids, synth.placements, strict=True)):
         rng = np.random.default_rng([synth.seed, k])
-        world_from_object = place_object(mesh, placement, board, rng)
+        world_from_object = place_object(mesh, placement, board, rng, synth.object_xy_m)
         placed = mesh.transformed(world_from_object)
         center = scene_center(board, placed)
         path = OrbitPath(center, n / synth.fps, synth.elevation_deg, synth.radius_m,
-                         synth.jitter_m, rng)  # fmt: skip
+                         synth.jitter_m, rng, synth.orbit_deg)  # fmt: skip
         cfw = _fit_object(path.cam_from_world(times), placed.vertices, intr, center)
+        cfw = hide_board(cfw, intr, board, placed.vertices, synth.board_visible_frac,
+                         FIT_MARGIN_PX)  # fmt: skip
+        exposure = SmoothNoise(rng, 1)
+        lighting = Lighting.make(synth.light, synth.light_azimuth_deg + k * synth.light_turn_deg,
+                                 synth.gloss)  # fmt: skip
+        wb = white_balance(synth.white_balance_drift, times, SmoothNoise(rng, 1))
+        props = place_props(synth.distractors, board, placed,
+                            np.random.default_rng([synth.seed, k, 23]))  # fmt: skip
         videos.append(VideoPlan(vid, placement, world_from_object, times, np.linalg.inv(cfw),
-                                path, SmoothNoise(rng, 1), synth.exposure_jitter))  # fmt: skip
+                                path, exposure, synth.exposure_jitter, lighting, wb,
+                                props))  # fmt: skip
     return CapturePlan(intr, board, mesh, videos)
 
 
@@ -129,7 +154,9 @@ def render_video(
 ) -> Iterator[tuple[int, RenderResult]]:
     """Frames of one video in order: (index, RenderResult; depth only when asked)."""
     renderer = Renderer(plan.intrinsics, plan.board, plan.mesh.transformed(video.world_from_object),
-                        table_seed=synth.seed, supersample=synth.supersample)  # fmt: skip
+                        table_seed=synth.seed, supersample=synth.supersample,
+                        lighting=video.lighting, props=video.props, table=synth.table)  # fmt: skip
+    drift = synth.white_balance_drift > 0
     for i in range(len(video.times_s)):
         poses = _shutter_poses(video, i, synth)
         mid = len(poses) // 2
@@ -138,5 +165,8 @@ def render_video(
             rgb, m, d = renderer.render_linear(cfw, depth=depth and k == mid)
             acc = rgb if acc is None else acc + rgb
             if k == mid:
-                mask, depth = m, d
-        yield i, RenderResult(to_uint8(acc * (video.gain(i) / len(poses))), mask, depth)
+                mask, frame_depth = m, d
+        gain = video.gain(i) / len(poses)
+        if drift:  # per channel; without drift the scalar keeps older captures' bytes
+            gain = (gain * video.white_balance[i]).astype(np.float32)
+        yield i, RenderResult(to_uint8(acc * gain), mask, frame_depth)

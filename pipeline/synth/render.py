@@ -1,9 +1,11 @@
 """Ray-cast renderer of the synthetic scene (open3d RaycastingScene, CPU).
 
-One scene holds the table, the board paper and the object. Per subsample ray:
-the hit geometry, Lambert shading (fixed directional light plus ambient, the
-geometric normal turned towards the camera) times the bilinear texture colour;
-subsamples are box-filtered to pixels (``supersample`` x ``supersample`` each).
+One scene holds the table, the board paper, the object and any props (distractors,
+merged after the object's triangles into one mesh). Per subsample ray: the hit
+geometry, the shading of :mod:`pipeline.synth.light` (directional lights plus
+ambient, the geometric normal turned towards the camera; optional cast shadows and
+a specular term) times the bilinear texture colour; subsamples are box-filtered to
+pixels (``supersample`` x ``supersample`` each).
 
 Pixel convention: integer coordinates are pixel centres (OpenCV). Subsample
 (a, b) of pixel (u, v) sits at ``(u + (b + 0.5) / ss - 0.5, v + (a + 0.5) / ss - 0.5)``.
@@ -24,6 +26,9 @@ the image of its rectangle); only the rays in the image of the object's bounding
 box go through the ray caster, and only its object hits are shaded, with
 per-triangle texel maps and per-frame facing. ``render_linear(..., reference=True)``
 casts every ray and shades every hit the obvious way; the two agree (tested).
+Cast shadows on the planes are shadow rays from the plane hits inside the image of
+the region the occluders can shade; object hits are shaded per hit when the light
+has shadows or gloss, per triangle otherwise.
 """
 
 from __future__ import annotations
@@ -36,22 +41,34 @@ import open3d as o3d
 
 from pipeline.cameras import Intrinsics
 from pipeline.params import BoardParams
-from pipeline.projection import normalized_coords, subsample_grid
+from pipeline.projection import subsample_grid
 from pipeline.render.texels import lookup, rgba8, to_uint8
-from pipeline.synth.scene import (
-    TABLE_SIDE_M,
-    TABLE_Z_M,
-    TexturedMesh,
-    board_texture,
-    paper_rect,
-    table_texture,
+from pipeline.synth.grid import PlaneAtlas, RayGrid
+from pipeline.synth.light import (
+    AMBIENT,
+    DIFFUSE,
+    LIGHT_DIR,
+    Lighting,
+    Occluders,
+    hull_edges,
+    shadow_hull,
 )
+from pipeline.synth.props import merge_meshes, table_image
+from pipeline.synth.scene import TABLE_SIDE_M, TABLE_Z_M, TexturedMesh, board_texture, paper_rect
 
-LIGHT_DIR = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])  # to the light
-AMBIENT, DIFFUSE = 0.35, 0.65
-BACKGROUND = np.array([0.5, 0.5, 0.52], np.float32)
-BG, TABLE, BOARD, OBJECT = 0, 1, 2, 3  # hit kinds
-TILE = 16  # subsample tiles, for finding the rays that may hit the object
+__all__ = ["AMBIENT", "DIFFUSE", "LIGHT_DIR", "Renderer", "RenderResult"]
+BG, TABLE, BOARD, OBJECT, PROP = 0, 1, 2, 3, 4  # hit kinds
+
+
+@dataclass
+class Hits:
+    """Ray-caster hits of the object and props among a grid's rays."""
+
+    flat: np.ndarray  # [M] flat grid indices
+    prim: np.ndarray  # [M] triangle of the merged mesh
+    bary: np.ndarray  # [M, 2] open3d primitive_uvs
+    t: np.ndarray  # [M] ray parameter (camera z)
+    dirs: np.ndarray  # [M, 3] world ray directions R (x, y, 1)
 
 
 @dataclass
@@ -59,81 +76,6 @@ class RenderResult:
     rgb: np.ndarray  # [H, W, 3] uint8
     mask: np.ndarray  # [H, W] bool, object
     depth: np.ndarray | None  # [H, W] float32, camera z in metres, inf = no hit; None: not asked
-
-
-@dataclass
-class PlaneAtlas:
-    """Table and paper textures side by side, pre-shaded, plus a background patch, so
-    every plane subsample comes out of one ``cv2.remap``."""
-
-    image: np.ndarray  # [H, W, 4] uint8 (rgba8)
-    from_world: dict[int, np.ndarray]  # kind -> 3x3 affine world (x, y, 1) -> atlas (col, row, 1)
-    rect: dict[int, tuple[float, float, float, float]]  # kind -> atlas (c0, r0, c1, r1)
-    bg: tuple[float, float]  # atlas (col, row) of the background patch
-
-    @classmethod
-    def build(cls, parts: dict[int, tuple[np.ndarray, tuple, float]], shade: float) -> PlaneAtlas:
-        """parts: kind -> (texture, world xy of its first texel's corner, texel size m).
-        Rows run along world y, columns along x."""
-        pad, col = 2, 0
-        tiles, from_world, rect = [], {}, {}
-        for kind, (tex, origin, texel) in parts.items():
-            h, w = tex.shape[:2]
-            c0 = col + pad
-            tiles.append((col, cv2.copyMakeBorder(shade * tex, pad, pad, pad, pad,
-                                                  cv2.BORDER_REPLICATE)))  # fmt: skip
-            s = 1.0 / texel
-            from_world[kind] = np.array(
-                [[s, 0, c0 - origin[0] * s - 0.5], [0, s, pad - origin[1] * s - 0.5], [0, 0, 1]]
-            )
-            rect[kind] = (c0 - 0.5, pad - 0.5, c0 + w - 0.5, pad + h - 0.5)
-            col += w + 2 * pad
-        image = np.empty((max(t.shape[0] for _, t in tiles), col + 8, 3), np.float32)
-        image[:] = BACKGROUND
-        for c, t in tiles:
-            image[: t.shape[0], c : c + t.shape[1]] = t
-        return cls(rgba8(image), from_world, rect, (col + 4.0, 4.0))
-
-    def inside(self, kind: int, maps: np.ndarray) -> np.ndarray:
-        c0, r0, c1, r1 = self.rect[kind]
-        return cv2.inRange(maps, (c0, r0), (c1, r1)) > 0
-
-
-@dataclass
-class RayGrid:
-    """Normalised coordinates of a grid of rays plus the tile bounds used to find the
-    rays that can reach a given box."""
-
-    xy: np.ndarray  # [h, w, 2] float32
-    tile_lo: np.ndarray  # [th, tw, 2]
-    tile_hi: np.ndarray  # [th, tw, 2]
-    corners: np.ndarray  # [4, 2]: every ray lies in the cone over this rectangle
-
-    @classmethod
-    def build(cls, intr: Intrinsics, u: np.ndarray, v: np.ndarray) -> RayGrid:
-        xy = np.ascontiguousarray(normalized_coords(intr, u, v), np.float32)
-        h, w = xy.shape[:2]
-        th, tw = -(-h // TILE), -(-w // TILE)
-        padded = np.pad(xy, ((0, th * TILE - h), (0, tw * TILE - w), (0, 0)), mode="edge")
-        tiles = padded.reshape(th, TILE, tw, TILE, 2)
-        lo, hi = xy.reshape(-1, 2).min(0), xy.reshape(-1, 2).max(0)
-        corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [lo[0], hi[1]], [hi[0], hi[1]]])
-        return cls(xy, tiles.min(axis=(1, 3)), tiles.max(axis=(1, 3)), corners)
-
-    def crop(self, points: np.ndarray, cam_from_world) -> tuple[slice, slice] | None:
-        """Rectangle of the grid holding every ray that can hit the convex hull of world
-        ``points`` [K, 3] (None: no ray can; everything when some point is behind)."""
-        pc = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-        h, w = self.xy.shape[:2]
-        if np.any(pc[:, 2] <= 1e-6):
-            return slice(0, h), slice(0, w)
-        n = pc[:, :2] / pc[:, 2:]
-        hit = np.all(self.tile_hi >= n.min(0), axis=-1) & np.all(self.tile_lo <= n.max(0), axis=-1)
-        if not hit.any():
-            return None
-        rows, cols = np.flatnonzero(hit.any(1)), np.flatnonzero(hit.any(0))
-        return (slice(rows[0] * TILE, min(h, (rows[-1] + 1) * TILE)),
-                slice(cols[0] * TILE, min(w, (cols[-1] + 1) * TILE)))  # fmt: skip
 
 
 class Renderer:
@@ -146,41 +88,52 @@ class Renderer:
         object_world: TexturedMesh,
         table_seed: int = 0,
         supersample: int = 2,
+        lighting: Lighting | None = None,
+        props: list[TexturedMesh] | tuple = (),
+        table: str = "textured",
     ):
         self.intr, self.ss = intrinsics, supersample
+        self.light = Lighting.make() if lighting is None else lighting
         paper = paper_rect(board)
         board_tex, board_texel = board_texture(board)
-        table_tex = table_texture(table_seed)
+        table_tex = table_image(table, table_seed)
         centre = np.array([(paper[0] + paper[2]) / 2, (paper[1] + paper[3]) / 2])
         tx0, ty0 = centre - TABLE_SIDE_M / 2
         table = (tx0, ty0, tx0 + TABLE_SIDE_M, ty0 + TABLE_SIDE_M)
         self.atlas = PlaneAtlas.build(
             {TABLE: (table_tex, (tx0, ty0), TABLE_SIDE_M / table_tex.shape[0]),
              BOARD: (board_tex, paper[:2], board_texel)},
-            shade=AMBIENT + DIFFUSE * max(0.0, LIGHT_DIR[2]),
+            shade=self.light.plane_shade,
         )  # fmt: skip
         self.plane_z = {TABLE: TABLE_Z_M, BOARD: 0.0}
         self.paper_corners = np.array([[x, y, 0.0] for x in paper[::2] for y in paper[1::2]])
         self.table = table
 
-        v, f = object_world.vertices, object_world.triangles
+        mesh = merge_meshes([object_world, *props])
+        self.n_object_tris = len(object_world.triangles)
+        v, f = mesh.vertices, mesh.triangles
         n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
         self.tri_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
         self.tri_offset = np.einsum("ij,ij->i", self.tri_normals, v[f[:, 0]])  # n . p on the plane
-        light = self.tri_normals @ LIGHT_DIR
-        self.tri_shade = (AMBIENT + DIFFUSE * np.maximum(0, np.stack([light, -light]))).astype(
+        self.tri_shade = np.stack([self.light.lambert(self.tri_normals),
+                                   self.light.lambert(-self.tri_normals)]).astype(
             np.float32
         )  # [2, F]: front, back
-        self.tri_uvs = object_world.triangle_uvs.astype(np.float32)
-        self.obj_tex = rgba8(object_world.texture)
+        self.tri_uvs = mesh.triangle_uvs.astype(np.float32)
+        self.obj_tex = rgba8(mesh.texture)
         th, tw = self.obj_tex.shape[:2]
         tex = np.stack([self.tri_uvs[..., 0] * tw - 0.5, (1 - self.tri_uvs[..., 1]) * th - 0.5], -1)
         self.tri_texel = np.concatenate(
             [tex[:, 0], tex[:, 1] - tex[:, 0], tex[:, 2] - tex[:, 0]], -1
         ).astype(np.float32)  # [F, 6]: t0, t1 - t0, t2 - t0
-        lo, hi = object_world.bounds
         corners = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)])
-        self.obj_box = lo + corners * (hi - lo)  # [8, 3]
+        self.boxes = [lo + corners * (hi - lo) for lo, hi in
+                      (m.bounds for m in (object_world, *props))]  # [8, 3] each  # fmt: skip
+        self.occluders = Occluders(v, f) if self.light.shadows else None
+        if self.occluders is not None:
+            self.shadow_hulls = [[(h, hull_edges(h[:, :2])) for h in
+                                  (shadow_hull(box, d, (0.0, TABLE_Z_M)) for box in self.boxes)]
+                                 for d in self.light.directions]  # per light, per item
 
         self.scene = o3d.t.geometry.RaycastingScene()
         kinds = {}
@@ -260,16 +213,19 @@ class Renderer:
         ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
         gid = ans["geometry_ids"].numpy()
         kind = self.kind_of_gid[np.minimum(gid, len(self.kind_of_gid) - 1)]
+        prim = ans["primitive_ids"].numpy()
+        if self.n_object_tris < len(self.tri_normals):  # props follow the object's triangles
+            kind = np.where((kind == OBJECT) & (prim >= self.n_object_tris), np.uint8(PROP), kind)
         return {
             "kind": kind,
             "t": ans["t_hit"].numpy(),
             "rays": rays,
-            "prim": ans["primitive_ids"].numpy(),
+            "prim": prim,
             "bary": ans["primitive_uvs"].numpy(),
         }
 
     # --- shading -------------------------------------------------------------------------
-    def _shade_reference(self, h: dict[str, np.ndarray]) -> np.ndarray:
+    def _shade_reference(self, origin, h: dict[str, np.ndarray]) -> np.ndarray:
         """Colours [N, 4] uint8 of ray-caster hits, the obvious way (reference path)."""
         kind, t, rays = h["kind"], h["t"], h["rays"]
         p = rays[:, :3].astype(float) + np.where(np.isfinite(t), t, 0)[:, None] * rays[:, 3:]
@@ -281,7 +237,10 @@ class Renderer:
                 p[sel, :2] @ self.atlas.from_world[k][:2, :2].T + self.atlas.from_world[k][:2, 2]
             )
         out = lookup(self.atlas.image, coords[:, 0], coords[:, 1])
-        sel = np.flatnonzero(kind == OBJECT)
+        if self.occluders is not None:
+            sel = np.flatnonzero((kind == TABLE) | (kind == BOARD))
+            out[sel] = self._darken(out[sel], self._plane_factor(origin, p[sel]))
+        sel = np.flatnonzero(kind >= OBJECT)
         prim, bary, d = h["prim"][sel], h["bary"][sel].astype(float), rays[sel, 3:]
         # open3d primitive_uvs (a, b): hit = (1 - a - b) v0 + a v1 + b v2 (tested)
         uv = self.tri_uvs[prim]  # [M, 3, 2]
@@ -293,18 +252,88 @@ class Renderer:
             self.tri_normals[prim]
             * -np.sign(np.einsum("ij,ij->i", self.tri_normals[prim], d))[:, None]
         )
-        shade = AMBIENT + DIFFUSE * np.maximum(0, n @ LIGHT_DIR)
-        out[sel] = np.minimum(albedo * shade[:, None] + 0.5, 255).astype(np.uint8)
+        shade, spec = self.light.shade(p[sel], n, origin, self.occluders)
+        out[sel] = self._lit(albedo, shade, spec)
         return out
 
-    def _shade_object(self, prim, bary, tri_shade) -> np.ndarray:
-        """Colours [M, 4] uint8 of object hits (fast path; same result as the reference)."""
+    def _albedo(self, prim, bary) -> np.ndarray:
+        """Texture colours [M, 4] uint8 of object and prop hits (fast path)."""
         g = self.tri_texel[prim]  # [M, 6]
         a, b = bary[:, 0], bary[:, 1]
-        albedo = lookup(self.obj_tex, g[:, 0] + a * g[:, 2] + b * g[:, 4],
-                        g[:, 1] + a * g[:, 3] + b * g[:, 5])  # fmt: skip
-        shade = tri_shade[prim][:, None]
-        return np.minimum(albedo * shade + np.float32(0.5), 255).astype(np.uint8)
+        return lookup(self.obj_tex, g[:, 0] + a * g[:, 2] + b * g[:, 4],
+                      g[:, 1] + a * g[:, 3] + b * g[:, 5])  # fmt: skip
+
+    def _shade_object(self, origin, hit: Hits, front: np.ndarray) -> np.ndarray:
+        """Colours [M, 4] uint8 of object hits (fast path; same result as the reference)."""
+        albedo = self._albedo(hit.prim, hit.bary)
+        if self.light.simple:
+            tri_shade = np.where(front, self.tri_shade[0], self.tri_shade[1])
+            shade = tri_shade[hit.prim][:, None]
+            return np.minimum(albedo * shade + np.float32(0.5), 255).astype(np.uint8)
+        n = self.tri_normals[hit.prim] * np.where(front[hit.prim], 1.0, -1.0)[:, None]
+        p = origin + hit.t[:, None].astype(float) * hit.dirs
+        return self._lit(albedo, *self.light.shade(p, n, origin, self.occluders))
+
+    @staticmethod
+    def _lit(albedo, shade, spec) -> np.ndarray:
+        """albedo [M, 4] uint8 x shade [M] + white specular [M] -> [M, 4] uint8."""
+        out = albedo.astype(np.float32)
+        out[:, :3] = out[:, :3] * shade[:, None] + 255 * spec[:, None] + 0.5
+        return np.minimum(out, 255).astype(np.uint8)
+
+    def _plane_factor(self, origin, points, lights=None) -> np.ndarray:
+        """Shadowed over lit shade [N] of table / paper points [N, 3]; ``lights`` [N, K]:
+        the lights whose shadow rays are cast (None: all)."""
+        up = np.broadcast_to(np.array([0.0, 0.0, 1.0]), points.shape)
+        shade = self.light.shade(points, up, origin, self.occluders, lights, specular=False)[0]
+        return shade / self.light.plane_shade
+
+    @staticmethod
+    def _darken(colour, factor) -> np.ndarray:
+        out = colour.astype(np.float32)
+        out[:, :3] = out[:, :3] * factor[:, None].astype(np.float32) + 0.5
+        return np.minimum(out, 255).astype(np.uint8)
+
+    def _shadow_planes(self, cam_from_world, origin, colour, kind, coords) -> None:
+        """Darken, in place, the plane subsamples that the occluders shade: shadow rays
+        towards a light only where the plane hit lies in the hull of an item's shadow."""
+        cand = []  # (flat indices, light)
+        for k, hulls in enumerate(self.shadow_hulls):
+            for pts, edges in hulls:
+                crop = self.sub.crop(pts, cam_from_world)
+                if crop is not None:
+                    cand.append((self._in_hull(crop, kind, coords, edges), k))
+        if not cand:
+            return
+        lights = np.zeros((kind.size, len(self.shadow_hulls)), bool)  # [H * W, K]
+        for f, k in cand:
+            lights[f, k] = True
+        flat = np.flatnonzero(lights.any(1))
+        lights = lights[flat]
+        k = kind.reshape(-1)[flat]
+        xy = self._world_xy(k, coords.reshape(-1, 2)[flat]).astype(float)
+        points = np.c_[xy, np.where(k == BOARD, 0.0, TABLE_Z_M)]
+        block = colour.reshape(-1, 4)
+        block[flat] = self._darken(block[flat], self._plane_factor(origin, points, lights))
+
+    def _world_xy(self, kind, coords) -> np.ndarray:
+        """World xy [N, 2] float32 of plane hits from their atlas coordinates [N, 2]."""
+        xy = np.empty((len(kind), 2), np.float32)
+        for kd in (TABLE, BOARD):
+            m = kind == kd
+            a = self.atlas.from_world[kd]  # diagonal affine: world -> atlas
+            xy[m] = (coords[m] - a[:2, 2]) / np.diag(a)[:2]
+        return xy
+
+    def _in_hull(self, crop, kind, coords, edges) -> np.ndarray:
+        """Flat indices of the plane subsamples in ``crop`` whose hit lies in the hull."""
+        rs, cs = crop
+        k, c = kind[rs, cs].reshape(-1), coords[rs, cs].reshape(-1, 2)
+        idx = np.flatnonzero((k == TABLE) | (k == BOARD))
+        xy = self._world_xy(k[idx], c[idx])
+        idx = idx[np.all(xy @ edges[:, :2].T + edges[:, 2] >= 0, axis=1)]
+        width = cs.stop - cs.start
+        return (rs.start + idx // width) * kind.shape[1] + cs.start + idx % width
 
     # --- frames ----------------------------------------------------------------------------
     def render_linear(
@@ -327,6 +356,8 @@ class Renderer:
         )
         colour = cv2.remap(self.atlas.image, coords, None, cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+        if self.occluders is not None:
+            self._shadow_planes(cam_from_world, origin, colour, sub_kind, coords)
         kind = sub_kind
         if not same:
             kind = np.zeros(self.px.xy.shape[:2], np.uint8)
@@ -334,36 +365,45 @@ class Renderer:
                 _, kind, t = self._plane_hits(origin, rot, cam_from_world, self.px, True)
         # the object over the planes, where the ray caster hits it
         front = self.tri_normals @ origin > self.tri_offset  # eye on the normal's side
-        tri_shade = np.where(front, self.tri_shade[0], self.tri_shade[1])
         hit = self._cast_object(origin, rot, cam_from_world, self.sub, sub_kind)
         if hit is not None:
-            flat, prim, bary, _ = hit
-            colour.reshape(-1, 4)[flat] = self._shade_object(prim, bary, tri_shade)
+            colour.reshape(-1, 4)[hit.flat] = self._shade_object(origin, hit, front)
         if not same:
             hit = self._cast_object(origin, rot, cam_from_world, self.px, kind)
         if depth and hit is not None:
-            t.reshape(-1)[hit[0]] = hit[3]
+            t.reshape(-1)[hit.flat] = hit.t
         return self._box(colour), kind == OBJECT, t
 
     def _cast_object(self, origin, rot, cam_from_world, grid: RayGrid, kind: np.ndarray):
-        """Cast the rays of ``grid`` that may hit the object; mark its hits in ``kind``.
-        -> (flat indices, triangles, barycentrics, t) of the object hits, or None."""
-        crop = grid.crop(self.obj_box, cam_from_world)
-        if crop is None:
+        """Cast the rays of ``grid`` that may hit the object or a prop (one crop each); mark
+        their hits in ``kind``. -> Hits, or None."""
+        parts = []
+        for box in self.boxes:
+            crop = grid.crop(box, cam_from_world)
+            if crop is None:
+                continue
+            rs, cs = crop
+            xy = grid.xy[rs, cs]
+            h = self._cast(origin, rot, xy.reshape(-1, 2))
+            i = np.flatnonzero(h["kind"] >= OBJECT)
+            flat = (rs.start + i // xy.shape[1]) * grid.xy.shape[1] + cs.start + i % xy.shape[1]
+            parts.append((flat, h["kind"][i], h["prim"][i], h["bary"][i], h["t"][i],
+                          h["rays"][i, 3:]))  # fmt: skip
+        if not parts:
             return None
-        rs, cs = crop
-        xy = grid.xy[rs, cs]
-        h = self._cast(origin, rot, xy.reshape(-1, 2))
-        i = np.flatnonzero(h["kind"] == OBJECT)
-        flat = (rs.start + i // xy.shape[1]) * grid.xy.shape[1] + cs.start + i % xy.shape[1]
-        kind.reshape(-1)[flat] = OBJECT
-        return flat, h["prim"][i], h["bary"][i], h["t"][i]
+        cols = parts[0]
+        if len(parts) > 1:  # overlapping crops cast some rays twice, with equal answers
+            cols = [np.concatenate(c) for c in zip(*parts, strict=True)]
+            _, first = np.unique(cols[0], return_index=True)
+            cols = [c[first] for c in cols]
+        kind.reshape(-1)[cols[0]] = cols[1]
+        return Hits(cols[0], cols[2], cols[3], cols[4], cols[5])
 
     def _reference(self, origin, rot, grid: RayGrid, shade: bool = True):
         """Every ray of ``grid`` through the ray caster: (colour | None, kind, t)."""
         h = self._cast(origin, rot, grid.xy.reshape(-1, 2))
         shape = grid.xy.shape[:2]
-        colour = self._shade_reference(h).reshape(*shape, 4) if shade else None
+        colour = self._shade_reference(origin, h).reshape(*shape, 4) if shade else None
         return colour, h["kind"].reshape(shape), h["t"].reshape(shape)
 
     def _box(self, colour: np.ndarray) -> np.ndarray:

@@ -19,7 +19,6 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from pipeline.errors import ParamsError
 from pipeline.geometry import make_transform, rotation_from_axis_angle, transform_points
 from pipeline.params import BoardParams
 
@@ -27,6 +26,7 @@ TABLE_Z_M = -0.0003
 TABLE_SIDE_M = 1.4  # square table top centred on the board
 TABLE_TEXTURE_PX = 2048  # ~0.7 mm texels: about one pixel at the working distance
 BOARD_TEXELS_PER_SQUARE = 40
+CHARUCO_TEXELS_PER_SQUARE = 80  # marker cells of a few texels each
 BOARD_MARGIN_SQUARES = 1.0  # white paper around the squares
 PAPER_WHITE = 0.92
 PRINT_BLACK = 0.06
@@ -78,8 +78,8 @@ def board_texture(board: BoardParams) -> tuple[np.ndarray, float]:
     Square edges fall on texel boundaries, so bilinear lookup puts the 50 % grey
     level exactly on each printed edge: antialiased edges without a shift.
     """
-    if board.kind != "checkerboard":
-        raise ParamsError("synth renders checkerboards only: set marker.board.kind: checkerboard")
+    if board.kind == "charuco":
+        return _charuco_texture(board)
     texel = board.square_m / BOARD_TEXELS_PER_SQUARE
     x0, y0, x1, y1 = paper_rect(board)
     w, h = int(round((x1 - x0) / texel)), int(round((y1 - y0) / texel))
@@ -88,6 +88,17 @@ def board_texture(board: BoardParams) -> tuple[np.ndarray, float]:
     black = board_square_is_black(board, xs[None, :], ys[:, None])
     tex = np.where(black, PRINT_BLACK, PAPER_WHITE).astype(np.float32)
     return np.repeat(tex[..., None], 3, axis=2), texel
+
+
+def _charuco_texture(board: BoardParams) -> tuple[np.ndarray, float]:
+    """OpenCV's ChArUco print (pipeline.board.render_board: same frame), flipped to rows
+    along +y, finer texels so the marker cells stay sharp."""
+    from pipeline.board import render_board  # the board module is heavier: load it on use
+
+    px = CHARUCO_TEXELS_PER_SQUARE
+    image, _ = render_board(board, px_per_square=px, margin_squares=BOARD_MARGIN_SQUARES)
+    level = PRINT_BLACK + (PAPER_WHITE - PRINT_BLACK) * image[::-1].astype(np.float32) / 255
+    return np.repeat(level[..., None], 3, axis=2), board.square_m / px
 
 
 # --- procedural textures -----------------------------------------------------------
@@ -238,17 +249,23 @@ def _px(m: float) -> int:
     return max(8, int(round(m * LABEL_PX_PER_M)))
 
 
-def make_box(size_m=(0.07, 0.05, 0.11), seed: int = 0) -> TexturedMesh:
-    """A product carton: every face a different label with big words."""
+BOX_WORDS = [["CHOCO", "FLAKES", "500g"], ["NUTRI", "FACTS", "BACK"], ["NEURAL", "MESH"],
+             ["CRISP", "OATS"], ["TOP", "OPEN"], ["BASE", "07x05"]]  # fmt: skip
+
+
+def make_box(size_m=(0.07, 0.05, 0.11), seed: int = 0, words=None) -> TexturedMesh:
+    """A product carton: every face a different label with big words (``words``: the
+    same words on every face instead)."""
     rng = np.random.default_rng([seed, 11])
     a, b, h = size_m
+    w = BOX_WORDS if words is None else [words] * 6
     faces = [  # normal, up, width, height, words
-        ((0, -1, 0), (0, 0, 1), a, h, ["CHOCO", "FLAKES", "500g"]),
-        ((0, 1, 0), (0, 0, 1), a, h, ["NUTRI", "FACTS", "BACK"]),
-        ((1, 0, 0), (0, 0, 1), b, h, ["NEURAL", "MESH"]),
-        ((-1, 0, 0), (0, 0, 1), b, h, ["CRISP", "OATS"]),
-        ((0, 0, 1), (0, 1, 0), a, b, ["TOP", "OPEN"]),
-        ((0, 0, -1), (0, 1, 0), a, b, ["BASE", "07x05"]),
+        ((0, -1, 0), (0, 0, 1), a, h, w[0]),
+        ((0, 1, 0), (0, 0, 1), a, h, w[1]),
+        ((1, 0, 0), (0, 0, 1), b, h, w[2]),
+        ((-1, 0, 0), (0, 0, 1), b, h, w[3]),
+        ((0, 0, 1), (0, 1, 0), a, b, w[4]),
+        ((0, 0, -1), (0, 1, 0), a, b, w[5]),
     ]
     atlas = _Atlas()
     tris, uvs = [], []
@@ -261,7 +278,8 @@ def make_box(size_m=(0.07, 0.05, 0.11), seed: int = 0) -> TexturedMesh:
 
 
 def make_can(
-    radius_m: float = 0.033, height_m: float = 0.12, segments: int = 96, seed: int = 0
+    radius_m: float = 0.033, height_m: float = 0.12, segments: int = 96, seed: int = 0,
+    words=None,
 ) -> TexturedMesh:
     """A food can: wrapped label (text + pattern) and printed caps."""
     rng = np.random.default_rng([seed, 13])
@@ -270,7 +288,7 @@ def make_can(
         rng,
         _px(2 * np.pi * radius_m),
         _px(height_m),
-        ["ALPHA  SOUP  ALPHA", "TOMATO  400g", "NEURAL  MESH"],
+        ["ALPHA  SOUP  ALPHA", "TOMATO  400g", "NEURAL  MESH"] if words is None else words,
     )
     cap_px = _px(2 * radius_m)
     side_pos = atlas.add(side)
@@ -338,10 +356,11 @@ REST_ROTATIONS = {
 
 
 def place_object(
-    mesh: TexturedMesh, placement: str, board: BoardParams, rng: np.random.Generator
+    mesh: TexturedMesh, placement: str, board: BoardParams, rng: np.random.Generator,
+    xy_m: tuple[float, float] | None = None,
 ) -> np.ndarray:
     """world_from_object: resting pose beside the board (+x side), random yaw and shift,
-    exactly on the table (min z of the placed mesh = 0)."""
+    exactly on the table (min z of the placed mesh = 0); ``xy_m``: footprint centre there."""
     yaw = rng.uniform(-np.pi, np.pi)
     rot = rotation_from_axis_angle([0, 0, 1], yaw) @ REST_ROTATIONS[placement]
     p = mesh.vertices @ rot.T
@@ -352,6 +371,8 @@ def place_object(
         x1 + OBJECT_GAP_M + footprint_r + rng.uniform(0, 0.015),
         (y0 + y1) / 2 + rng.uniform(-0.02, 0.02),
     ])  # fmt: skip
+    if xy_m is not None:
+        target = np.asarray(xy_m, float)
     t = np.array([*(target - (lo[:2] + hi[:2]) / 2), -lo[2]])
     return make_transform(rot, t)
 

@@ -1,4 +1,5 @@
-"""A hand-held phone path: one full orbit with wandering height, distance and shake.
+"""A hand-held phone path: an orbit (by default a little over one turn) with wandering
+height, distance and shake.
 
 The path is a smooth function of time, so motion blur can sample poses inside a
 frame's shutter interval and the ground-truth pose is the one at the frame time.
@@ -12,7 +13,7 @@ import numpy as np
 
 from pipeline.geometry import look_at_cam_from_world, make_transform, rotation_from_axis_angle
 
-ORBIT_DEG = 380.0  # a little over a full turn: the path closes and overlaps itself
+ORBIT_DEG = 380.0  # default: a little over a full turn, the path closes and overlaps itself
 LOOK_JITTER_PER_M = 3.0  # look-at target shake, in units of jitter_m
 ROLL_DEG_PER_M = 500.0  # camera roll shake: 2 deg at the default jitter of 4 mm
 
@@ -41,6 +42,7 @@ class OrbitPath:
     radius_m: tuple[float, float]
     jitter_m: float
     rng: np.random.Generator
+    orbit_deg: float = ORBIT_DEG
 
     def __post_init__(self) -> None:
         r = self.rng
@@ -61,7 +63,7 @@ class OrbitPath:
 
     def eye(self, t: np.ndarray) -> np.ndarray:  # [N, 3]
         s = self._progress(t)
-        az = self.azimuth0 + self.direction * np.radians(ORBIT_DEG) * s
+        az = self.azimuth0 + self.direction * np.radians(self.orbit_deg) * s
         e0, e1 = np.radians(self.elevation_deg)
         elev = (e0 + e1) / 2 + 0.97 * (e1 - e0) / 2 * np.sin(
             2 * np.pi * self.elev_cycles * s + self.elev_phase
