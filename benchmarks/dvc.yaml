@@ -56,6 +56,8 @@ stages:
         - pipeline/io/mesh.py
         - pipeline/io/stage_inputs.py
         - pipeline/io/video.py
+        - pipeline/io/video_write.py
+        - pipeline/board.py
       params:
         - benchmarks/params.yaml:
           - variant
@@ -123,6 +125,7 @@ stages:
       - pipeline/texture
       - pipeline/render
       - pipeline/synth
+      - pipeline/board.py
       - pipeline/dimensions.py
       - pipeline/projection.py
       - pipeline/cameras.py
@@ -201,6 +204,8 @@ stages:
       - pipeline/dimensions.py
       - pipeline/render
       - pipeline/synth
+      - pipeline/board.py
+      - pipeline/io/video_write.py
       - pipeline/field/views.py
       - pipeline/projection.py
       - pipeline/cameras.py
