@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.io.video import DecodeStats
 from pipeline.params import FramesParams
 
 
@@ -132,3 +133,39 @@ def frame_name(c: Candidate, ext: str) -> str:
     """Video frames are named by source index; images keep their file stem."""
     stem = c.source_name.rsplit(".", 1)[0] if c.source_name else f"frame_{c.source_index:06d}"
     return f"{stem}.{ext}"
+
+
+def _missing_where(stats: DecodeStats, source: object) -> str:
+    """Where a video's frames are missing: a cut-short stream, holes in time, or both."""
+    declared = stats.declared_frames
+    where = []
+    if declared and stats.slots < declared:
+        where.append(f"stops decoding after {stats.last_time_s:.3f} s (frame {stats.slots - 1})")
+    if stats.gaps_s:
+        holes = ", ".join(f"{a:.3f}-{b:.3f} s" for a, b in stats.gaps_s[:3])
+        more = ", ..." if len(stats.gaps_s) > 3 else ""
+        where.append(f"has {len(stats.gaps_s)} hole(s) in time ({holes}{more})")
+    length = f" declares {declared} frames ({declared / stats.fps:.3f} s) but" if declared else ""
+    return f"video {source}{length} {' and '.join(where)}"
+
+
+def check_missing(stats: DecodeStats, max_missing_frac: float, source: object) -> list[str]:
+    """Warnings on frames a video should hold but did not decode; past the threshold, an error.
+
+    [] when nothing is missing (always for image folders: they declare no length).
+    """
+    missing, expected = stats.missing_frames, stats.expected_frames
+    if missing <= 0:
+        return []
+    share = missing / expected
+    what = f"{_missing_where(stats, source)}: {missing} of {expected} frames ({share:.1%}) missing"
+    if share > max_missing_frac:
+        raise InputError(
+            f"{what}, over frames.max_missing_frac={max_missing_frac:g}: the file is truncated "
+            "or corrupt; re-export or re-copy the video, or raise frames.max_missing_frac to "
+            "accept the loss"
+        )
+    return [
+        f"{what} (accepted: frames.max_missing_frac={max_missing_frac:g}); the frames cover "
+        "less of the capture: re-export or re-copy the video to recover them"
+    ]

@@ -13,9 +13,9 @@ import cv2
 from tqdm import tqdm
 
 from pipeline.errors import InputError
-from pipeline.frames import best_per_interval, decide, frame_name
+from pipeline.frames import best_per_interval, check_missing, decide, frame_name
 from pipeline.io.atomic import atomic_dir, write_json
-from pipeline.io.video import iter_frames, probe_fps
+from pipeline.io.video import DecodeStats, iter_frames, probe_fps
 from pipeline.params import FramesParams, load_params
 from stages._common import run_stage, split_paths, stage_parser
 
@@ -27,11 +27,14 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video:
     fp: FramesParams = params["frames"]
     source = inputs["video"]
     source_fps = probe_fps(source)
+    stats = DecodeStats()
     # An image folder has no clock: its images are frames at the sampling rate.
-    decoded = iter_frames(source, folder_fps=fp.fps or 1.0)
+    decoded = iter_frames(source, folder_fps=fp.fps or 1.0, stats=stats)
     stream = ((f.index, f.time_s, f.name, f.image) for f in decoded)
     progress = tqdm(stream, desc=f"frames {video}", unit="frame", file=sys.stderr)
     candidates = decide(list(best_per_interval(progress, fp.fps, fp.max_side_px)), fp)
+    # before min_frames: a cut-short video must say so, not that it has few frames
+    warnings = check_missing(stats, fp.max_missing_frac, source)
     kept = [c for c in candidates if c.kept]
     if len(kept) < fp.min_frames:
         raise InputError(
@@ -52,6 +55,8 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video:
         "sample_fps": fp.fps,
         "size_px": [out_w, out_h],
         "scale": first.scale,
+        **_decode_summary(stats, warnings),
+        "gaps_s": [[round(a, 6), round(b, 6)] for a, b in stats.gaps_s],
         "frames": [
             {
                 "name": name,
@@ -79,8 +84,21 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video:
             "rejected_blur": sum(1 for c in candidates if c.reason and "blur" in c.reason),
             "width_px": out_w,
             "height_px": out_h,
+            **_decode_summary(stats, warnings),
         },
     )
+    for w in warnings:
+        print(f"WARNING: [stage=frames, video={video}] {w}", file=sys.stderr)
+
+
+def _decode_summary(stats: DecodeStats, warnings: list[str]) -> dict:
+    """Frames the source declared, decoded and missed, for the manifest, metrics and report."""
+    return {
+        "declared_frames": stats.declared_frames,
+        "decoded_frames": stats.decoded_frames,
+        "missing_frames": stats.missing_frames,
+        "warnings": warnings,
+    }
 
 
 def cli(argv: list[str] | None = None) -> int:

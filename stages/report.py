@@ -4,12 +4,15 @@
         --in-textured data/out/textured --in-eval data/eval/metrics.json \\
         --in-dimensions data/out/dimensions.json --in-scale data/fused/scale.json \\
         --in-register data/refined/transforms.json --in-mesh_metrics data/metrics/mesh.json \\
-        --in-masks data/masks --in-viewer pipeline/assets/model-viewer/model-viewer-umd.min.js \\
+        --in-masks data/masks --in-frames_metrics data/metrics/frames \\
+        --in-viewer pipeline/assets/model-viewer/model-viewer-umd.min.js \\
         --out-report data/out/report.html
 
 The textured GLB in an offline 3D viewer, the evaluation, dimensions, per-video scale
 and sigma, registration scores, unobserved surface and the mask contact sheets
-(pipeline/report.py). Every video of the registration must have its contact sheet.
+(pipeline/report.py); under its first line, every warning the stages recorded (a video
+that decoded only in part, an ambiguous registration). Every video of the registration
+must have its contact sheet.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from stages._common import run_stage, split_paths, stage_parser
 
 STAGE = "report"
 INPUTS = ["textured", "eval", "dimensions", "scale", "register", "mesh_metrics", "masks",
-          "viewer"]  # fmt: skip
+          "frames_metrics", "viewer"]  # fmt: skip
 OUTPUTS = ["report"]
 
 
@@ -33,6 +36,18 @@ def _read_bytes(path: Path, what: str) -> bytes:
     if not path.is_file():
         raise InputError(f"{what} {path} not found: run the stage that writes it")
     return path.read_bytes()
+
+
+def stage_warnings(frames_metrics: Path, register: dict, videos: list[str]) -> list[str]:
+    """Every video's frames warnings (a video decoded in part) and the registration's."""
+    out = []
+    for v in videos:
+        path = frames_metrics / f"{v}.json"
+        metrics = read_stage_json(path, "frames metrics") if path.is_file() else {}
+        out += [f"frames[{v}]: {w}" for w in metrics.get("warnings") or []]
+    for v, rec in register["videos"].items():
+        out += [f"register[{v}]: {w}" for w in rec.get("warnings") or []]
+    return out
 
 
 def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=None) -> None:
@@ -49,6 +64,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
         registration=register,
         mesh=read_stage_json(Path(inputs["mesh_metrics"]), "mesh metrics"),
         contact_sheets=sheets,
+        warnings=stage_warnings(Path(inputs["frames_metrics"]), register, videos),
     )
     page = build_report(data)
     with atomic_file(outputs["report"]) as f:

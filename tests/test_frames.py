@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +18,8 @@ from pipeline.params import FramesParams
 from stages import frames as frames_stage
 
 REPO = Path(__file__).resolve().parents[1]
+DEMO = REPO / "data" / "capture" / "upright.mp4"
+MP4_STTS_PATH = [b"moov", b"trak", b"mdia", b"minf", b"stbl", b"stts"]
 
 
 def _texture(seed: int = 0, size: int = 900) -> np.ndarray:
@@ -44,6 +47,85 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
     for f in frames:
         writer.write(f)
     writer.release()
+
+
+def _stage_cli(tmp: Path, video: Path, vid: str = "upright") -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "stages.frames", "--params", str(REPO / "params.yaml"),
+         "--video", vid, "--in-video", str(video), "--out-frames", str(tmp / "out"),
+         "--out-metrics", str(tmp / "m.json")],
+        cwd=REPO, capture_output=True, text=True,
+    )  # fmt: skip
+
+
+def _corrupt_demo(tmp: Path) -> Path:
+    """The demo video with bytes 400 000-1 200 000 overwritten by (seeded) random data."""
+    data = bytearray(DEMO.read_bytes())
+    data[400_000:1_200_000] = np.random.default_rng(0).bytes(800_000)
+    bad = tmp / "upright.mp4"
+    bad.write_bytes(data)
+    return bad
+
+
+def _boxes(data: bytes, start: int, end: int):
+    """(offset, size, kind) of the mp4 boxes in data[start:end]."""
+    while start < end:
+        size, kind = struct.unpack(">I4s", data[start : start + 8])
+        yield start, size, kind
+        start += size
+
+
+def _find_box(data: bytes, path: list[bytes]) -> list[int]:
+    """Offsets of the boxes along ``path`` from the top level."""
+    offsets, start, end = [], 0, len(data)
+    for kind in path:
+        start, size = next((o, n) for o, n, k in _boxes(data, start, end) if k == kind)
+        offsets.append(start)
+        start, end = start + 8, start + size
+    return offsets
+
+
+def _with_time_gap(data: bytes, frame: int, slots: int) -> bytes:
+    """The mp4 with ``frame`` lasting ``slots`` frame times: a hole in time after it."""
+    data = bytearray(data)
+    *parents, at = _find_box(data, MP4_STTS_PATH)
+    assert _find_box(data, [b"mdat"])[0] < parents[0]  # growing moov moves no sample
+    assert struct.unpack(">I", data[at + 12 : at + 16])[0] == 1  # one run: constant rate
+    count, delta = struct.unpack(">II", data[at + 16 : at + 24])
+    runs = [(frame, delta), (1, delta * slots), (count - frame - 1, delta)]
+    stts = struct.pack(">I4sII", 16 + 8 * len(runs), b"stts", 0, len(runs))
+    stts += b"".join(struct.pack(">II", *run) for run in runs)
+    data[at : at + 24] = stts
+    for o in parents:
+        size = struct.unpack(">I", data[o : o + 4])[0] + len(stts) - 24
+        data[o : o + 4] = struct.pack(">I", size)
+    edts = _find_box(data, [b"moov", b"trak", b"edts"])[-1]
+    data[edts + 4 : edts + 8] = b"free"  # its edit list would cut the longer track
+    return bytes(data)
+
+
+def _gap_mp4(tmp: Path) -> Path:
+    """40 frames at 10 fps; frame 20 lasts 4 frame times, so slots 21-23 are a hole."""
+    video = tmp / "gap.mp4"
+    h, w = 240, 320
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (w, h))
+    for f in _frames(40, set(), w, h):
+        writer.write(f)
+    writer.release()
+    video.write_bytes(_with_time_gap(video.read_bytes(), frame=20, slots=4))
+    return video
+
+
+def _truncated_avi(tmp: Path) -> Path:
+    """40 frames at 10 fps declared; the file ends where frame 37 starts."""
+    video = tmp / "cut.avi"
+    _write_video(video, _frames(40, set()), fps=10.0)
+    data = video.read_bytes()
+    movi, idx1 = data.find(b"movi"), data.find(b"idx1")
+    chunks = [i for i in range(movi, idx1) if data.startswith(b"00dc", i)]
+    assert len(chunks) == 40
+    video.write_bytes(data[: chunks[37]])
+    return video
 
 
 def _run(tmp: Path, source: Path, **params) -> tuple[Path, dict]:
@@ -149,3 +231,59 @@ def test_cli_error_names_stage_and_video(tmp_path):
     assert "stage=frames" in proc.stderr and "video=cam7" in proc.stderr
     assert "broken.mp4" in proc.stderr
     assert not out.exists() and not (tmp_path / "m.json").exists()
+
+
+def test_corrupt_video_cut_short_is_error(tmp_path):
+    # the issue's corruption: OpenCV decodes frames 0-8 (0-1 s), then read() fails
+    proc = _stage_cli(tmp_path, _corrupt_demo(tmp_path))
+    assert proc.returncode == 2
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, proc.stderr
+    line = errors[0]
+    assert line.startswith("error: [stage=frames, video=upright]")
+    assert "declares 40 frames (5.000 s)" in line and "stops decoding after 1.000 s" in line
+    assert "31 of 40 frames" in line
+    assert "re-copy the video" in line and "raise frames.max_missing_frac" in line
+    assert not (tmp_path / "out").exists() and not (tmp_path / "m.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("make", "decoded", "missing", "indices", "what"),
+    [
+        (_truncated_avi, 37, 3, list(range(37)), "stops decoding after 3.600 s (frame 36)"),
+        (_gap_mp4, 40, 3, [*range(21), *range(24, 43)], "1 hole(s) in time (2.000-2.400 s)"),
+    ],
+)
+def test_missing_frames_within_threshold_warn(tmp_path, capsys, make, decoded, missing,
+                                              indices, what):  # fmt: skip
+    video = make(tmp_path)
+    _, man = _run(tmp_path, video, fps=None, min_frames=4, max_missing_frac=0.1)
+    metrics = read_json(tmp_path / "m.json")
+    for record in (man, metrics):
+        assert record["declared_frames"] == 40 and record["decoded_frames"] == decoded
+        assert record["missing_frames"] == missing
+        assert len(record["warnings"]) == 1 and what in record["warnings"][0]
+    assert [f["source_index"] for f in man["frames"]] == indices
+    assert f"WARNING: [stage=frames, video=vid] video {video}" in capsys.readouterr().err
+    with pytest.raises(InputError, match=r"over frames.max_missing_frac=0.02"):
+        _run(tmp_path / "strict", video, fps=None, min_frames=4)
+
+
+def test_intact_video_has_no_warning(tmp_path, capsys):
+    _, man = _run(tmp_path, DEMO, fps=None)
+    metrics = read_json(tmp_path / "m.json")
+    for record in (man, metrics):
+        assert record["declared_frames"] == record["decoded_frames"] == 40
+        assert record["missing_frames"] == 0 and record["warnings"] == []
+    assert man["gaps_s"] == [] and len(man["frames"]) == 40
+    assert "WARNING" not in capsys.readouterr().err
+
+
+def test_image_folder_has_no_declared_length(tmp_path):
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for i, f in enumerate(_frames(10, set())):
+        cv2.imwrite(str(folder / f"shot_{i:02d}.png"), f)
+    _, man = _run(tmp_path, folder, fps=None, min_frames=4)
+    assert man["declared_frames"] is None and man["decoded_frames"] == 10
+    assert man["missing_frames"] == 0 and man["warnings"] == []

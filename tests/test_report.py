@@ -69,6 +69,10 @@ def report_inputs(tmp_path_factory):
     for name, doc in docs.items():
         ins[name] = root / f"{name}.json"
         write_json(ins[name], doc)
+    ins["frames_metrics"] = root / "frames_metrics"  # the frames stage's, one per video
+    write_json(ins["frames_metrics"] / "upright.json", {"sampled": 40, "warnings": []})
+    write_json(ins["frames_metrics"] / "flipped.json", {"sampled": 39, "warnings": [
+        "video flipped.mp4 stops decoding after 4.875 s: 1 of 40 frames (2.5%) missing"]})
     return root, ins
 
 
@@ -82,6 +86,11 @@ def test_report_is_self_contained_and_names_every_section(report_inputs):
                  "447580 faces", "no faces crossing): yes", "a pixel at the object (0.74 mm)"):
         assert text in page
     assert page.count("data:image/jpeg;base64,") == 2
+    # the warnings stand right under the first line, each naming its stage and video
+    head = page[page.index('id="scale-line"'):page.index("<h2>")]
+    assert '<div id="warnings"><strong>WARNING</strong>' in head
+    assert "frames[flipped]: video flipped.mp4 stops decoding after 4.875 s" in head
+    assert "register[flipped]: colour correlation low" in head
     # offline: nothing is fetched from elsewhere (no src/href to a URL)
     assert "src=\"http" not in page and "href=\"http" not in page and "sourceMappingURL" not in page
 
