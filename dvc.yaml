@@ -8,10 +8,10 @@ stages:
     foreach: ${videos}
     do:
       cmd: >-
-        python -m stages.frames --params params.yaml --video ${key}
-        --in-video ${item.path}
-        --out-frames data/frames/${key}
-        --out-metrics data/metrics/frames/${key}.json
+        python -m stages.frames --params params.yaml --video "${key}"
+        --in-video "${item.path}"
+        --out-frames "data/frames/${key}"
+        --out-metrics "data/metrics/frames/${key}.json"
       deps:
         - ${item.path}
         - stages/frames.py
@@ -29,10 +29,10 @@ stages:
     foreach: ${videos}
     do:
       cmd: >-
-        python -m stages.sfm --params params.yaml --video ${key}
-        --in-frames data/frames/${key}
-        --out-sfm data/sfm/${key}
-        --out-metrics data/metrics/sfm/${key}.json
+        python -m stages.sfm --params params.yaml --video "${key}"
+        --in-frames "data/frames/${key}"
+        --out-sfm "data/sfm/${key}"
+        --out-metrics "data/metrics/sfm/${key}.json"
       deps:
         - data/frames/${key}
         - stages/sfm.py
@@ -55,11 +55,11 @@ stages:
     foreach: ${videos}
     do:
       cmd: >-
-        python -m stages.marker --params params.yaml --video ${key}
-        --in-frames data/frames/${key}
-        --in-sfm data/sfm/${key}
-        --out-marker data/markers/${key}.json
-        --out-metrics data/metrics/marker/${key}.json
+        python -m stages.marker --params params.yaml --video "${key}"
+        --in-frames "data/frames/${key}"
+        --in-sfm "data/sfm/${key}"
+        --out-marker "data/markers/${key}.json"
+        --out-metrics "data/metrics/marker/${key}.json"
       deps:
         - data/frames/${key}
         - data/sfm/${key}
@@ -73,6 +73,7 @@ stages:
         - pipeline/io/stage_inputs.py
       params:
         - marker
+        - videos.${key}.cameras_unit_m
       outs:
         - data/markers/${key}.json
       metrics:
@@ -83,14 +84,14 @@ stages:
     foreach: ${videos}
     do:
       cmd: >-
-        python -m stages.field --params params.yaml --video ${key}
-        --in-frames data/frames/${key}
-        --in-sfm data/sfm/${key}
-        --in-marker data/markers/${key}.json
-        --in-masks data/masks/${key}
-        --out-field data/fields/${key}
-        --out-log data/plots/field/${key}.csv
-        --out-metrics data/metrics/field/${key}.json
+        python -m stages.field --params params.yaml --video "${key}"
+        --in-frames "data/frames/${key}"
+        --in-sfm "data/sfm/${key}"
+        --in-marker "data/markers/${key}.json"
+        --in-masks "data/masks/${key}"
+        --out-field "data/fields/${key}"
+        --out-log "data/plots/field/${key}.csv"
+        --out-metrics "data/metrics/field/${key}.json"
       deps:
         - data/frames/${key}
         - data/sfm/${key}
@@ -105,6 +106,7 @@ stages:
         - pipeline/field/model.py
         - pipeline/field/render.py
         - pipeline/field/train.py
+        - pipeline/field/progress.py
         - pipeline/field/losses.py
         - pipeline/field/views.py
         - pipeline/field/hull_init.py
@@ -133,10 +135,10 @@ stages:
     foreach: ${videos}
     do:
       cmd: >-
-        python -m stages.partial_mesh --params params.yaml --video ${key}
-        --in-field data/fields/${key}
-        --out-mesh data/partial/${key}.ply
-        --out-metrics data/metrics/partial_mesh/${key}.json
+        python -m stages.partial_mesh --params params.yaml --video "${key}"
+        --in-field "data/fields/${key}"
+        --out-mesh "data/partial/${key}.ply"
+        --out-metrics "data/metrics/partial_mesh/${key}.json"
       deps:
         - data/fields/${key}
         - stages/partial_mesh.py
@@ -161,12 +163,12 @@ stages:
     foreach: ${videos}
     do:
       cmd: >-
-        python -m stages.mask --params params.yaml --video ${key}
-        --in-frames data/frames/${key}
-        --in-sfm data/sfm/${key}
-        --in-marker data/markers/${key}.json
-        --out-masks data/masks/${key}
-        --out-metrics data/metrics/mask/${key}.json
+        python -m stages.mask --params params.yaml --video "${key}"
+        --in-frames "data/frames/${key}"
+        --in-sfm "data/sfm/${key}"
+        --in-marker "data/markers/${key}.json"
+        --out-masks "data/masks/${key}"
+        --out-metrics "data/metrics/mask/${key}.json"
       deps:
         - data/frames/${key}
         - data/sfm/${key}
@@ -183,6 +185,7 @@ stages:
       params:
         - mask
         - videos.${key}.mask_box
+        - videos.${key}.masks
       outs:
         - data/masks/${key}
       metrics:
@@ -321,6 +324,7 @@ stages:
       - pipeline/cameras.py
       - pipeline/geometry.py
       - pipeline/synth
+      - pipeline/board.py
       - pipeline/io/fanin.py
       - pipeline/io/field.py
       - pipeline/io/masks.py
@@ -394,6 +398,7 @@ stages:
       - pipeline/projection.py
       - pipeline/render
       - pipeline/synth
+      - pipeline/board.py
     params:
       - texture
     outs:
@@ -429,6 +434,8 @@ stages:
       - pipeline/dimensions.py
       - pipeline/render
       - pipeline/synth
+      - pipeline/board.py
+      - pipeline/io/video_write.py
       - pipeline/field/views.py
       - pipeline/cameras.py
       - pipeline/geometry.py
@@ -464,6 +471,7 @@ stages:
       --in-register data/refined/transforms.json
       --in-mesh_metrics data/metrics/mesh.json
       --in-masks data/masks
+      --in-frames_metrics data/metrics/frames
       --in-viewer pipeline/assets/model-viewer/model-viewer-umd.min.js
       --out-report data/out/report.html
     deps:
@@ -474,6 +482,7 @@ stages:
       - data/refined/transforms.json
       - data/metrics/mesh.json
       - data/masks
+      - data/metrics/frames
       - pipeline/assets/model-viewer
       - stages/report.py
       - pipeline/report.py

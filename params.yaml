@@ -4,16 +4,21 @@
 
 # The captures: one entry per video (id -> file or image folder). Ids must match
 # [A-Za-z0-9_-]+. `cameras: null` runs SfM; a path to a transforms.json, a COLMAP
-# model folder or a cameras_sphere.npz uses those cameras instead.
+# model folder or a cameras_sphere.npz uses those cameras instead. Keep every key, even
+# null: the stages' DVC params list them.
 videos:
   upright:
     path: data/capture/upright.mp4
     cameras: null
+    cameras_unit_m: null   # metres per unit of a metric `cameras` file (DTU npz: 0.001)
     mask_box: null   # mask.method box: {frame: frame_000010.png, box_px: [x0, y0, x1, y1]}
+    masks: null      # a folder of given masks (one per source image) instead of segmenting
   flipped:
     path: data/capture/flipped.mp4
     cameras: null
+    cameras_unit_m: null   # metres per unit of a metric `cameras` file (DTU npz: 0.001)
     mask_box: null   # mask.method box: {frame: frame_000010.png, box_px: [x0, y0, x1, y1]}
+    masks: null      # a folder of given masks (one per source image) instead of segmenting
 
 frames:
   fps: 8.0            # sampling rate (null keeps every frame)
@@ -23,6 +28,7 @@ frames:
   blur_window: 7
   blur_min_ratio: 0.6
   image_ext: png
+  max_missing_frac: 0.02  # share of a video's frames that may fail to decode (warning); more: error
 
 sfm:
   matcher: sequential   # sequential | exhaustive

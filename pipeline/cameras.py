@@ -11,7 +11,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from pipeline.geometry import camera_centers, decompose_similarity
+from pipeline.geometry import cam_from_ref, camera_centers
 
 # COLMAP, nerfstudio and instant-ngp put the centre of pixel (0, 0) at (0.5, 0.5);
 # our Intrinsics use OpenCV's convention (pixel centres at integers).
@@ -113,13 +113,8 @@ class CameraSet:
         Camera frames stay metric-consistent with the new world: translations are
         scaled with it, so depths come out in the new units.
         """
-        s, r, t = decompose_similarity(new_from_world)
-        rc = self.cam_from_world[:, :3, :3]  # [N, 3, 3]
-        tc = self.cam_from_world[:, :3, 3]  # [N, 3]
-        out = np.tile(np.eye(4), (len(self), 1, 1))
-        out[:, :3, :3] = rc @ r.T
-        out[:, :3, 3] = s * tc - np.einsum("nij,j->ni", rc @ r.T, t)
-        return replace(self, cam_from_world=out, units=units or self.units)
+        return replace(self, cam_from_world=cam_from_ref(self.cam_from_world, new_from_world),
+                       units=units or self.units)
 
     def subset(self, names: list[str]) -> CameraSet:
         idx = [self.index(n) for n in names]

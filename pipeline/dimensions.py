@@ -39,7 +39,8 @@ def pixel_at_object_m(
 
 
 def object_dimensions(
-    vertices_m: np.ndarray, rel_sigma: float, voxel_m: float = 0.0, pixel_m: float = 0.0
+    vertices_m: np.ndarray, rel_sigma: float, voxel_m: float = 0.0, pixel_m: float = 0.0,
+    scaled: bool = True, board_frame: bool = True,
 ) -> dict:
     """Extents in mm of vertices [V, 3] (reference board frame, z up), two boxes:
     ``upright`` (``upright_box``) and ``oriented``: open3d's minimal oriented box.
@@ -47,10 +48,12 @@ def object_dimensions(
     marching-cubes voxel (the surface's quantisation), and a pixel at the object for each
     of the extent's two sides (``pixel_m``, ``pixel_at_object_m``): the silhouettes place
     a side to about a pixel. Without that term the demo box read 71.43 +- 0.23 mm for
-    its 70 mm (docs/benchmarks.md, "The size's sigma")."""
+    its 70 mm (docs/benchmarks.md, "The size's sigma").
+    Unscaled (``scaled`` false): the vertices are in SfM units and so are the extents
+    (keys ``extents_sfm``, ``sigma_sfm``). Not in a board frame (metric cameras' axes, an
+    SfM frame): z is not up, so only the oriented box."""
     v = np.asarray(vertices_m, float)
-    box = upright_box(v)
-    (cx, cy), length, width, height = box["center"], box["length"], box["width"], box["height"]
+    factor, suffix = (1e3, "mm") if scaled else (1.0, "sfm")
     obb = o3d.geometry.OrientedBoundingBox.create_from_points_minimal(
         o3d.utility.Vector3dVector(v)
     )
@@ -59,19 +62,22 @@ def object_dimensions(
     def mm(extents) -> dict:
         e = np.asarray(extents, float)
         sigma = np.sqrt((e * rel_sigma) ** 2 + (voxel_m / 2) ** 2 + 2 * pixel_m**2)
-        return {"extents_mm": [round(float(x) * 1e3, 3) for x in e],
-                "sigma_mm": [round(float(s) * 1e3, 3) for s in sigma]}  # fmt: skip
+        return {f"extents_{suffix}": [round(float(x) * factor, 3) for x in e],
+                f"sigma_{suffix}": [round(float(s) * factor, 3) for s in sigma]}  # fmt: skip
 
-    return {
-        "units": "mm",
-        "upright": {**mm([length, width, height]), "axes": ["length", "width", "height"],
-                    "yaw_deg": round(box["yaw_deg"], 3),
-                    "footprint_center_mm": [round(cx * 1e3, 3), round(cy * 1e3, 3)]},  # fmt: skip
-        "oriented": {**mm(oriented), "center_mm": [round(float(c) * 1e3, 3) for c in obb.center],
-                     "rotation": np.asarray(obb.R).tolist()},  # fmt: skip
-        "scale_rel_sigma": float(rel_sigma),
-        "pixel_mm": round(float(pixel_m) * 1e3, 3),
-    }
+    out = {"units": "mm" if scaled else "sfm units", "scaled": bool(scaled),
+           "board_frame": bool(board_frame)}  # fmt: skip
+    if board_frame:
+        box = upright_box(v)
+        (cx, cy), length, width, height = box["center"], box["length"], box["width"], box["height"]
+        out["upright"] = {**mm([length, width, height]), "axes": ["length", "width", "height"],
+                          "yaw_deg": round(box["yaw_deg"], 3),
+                          f"footprint_center_{suffix}": [round(cx * factor, 3),
+                                                         round(cy * factor, 3)]}  # fmt: skip
+    out["oriented"] = {**mm(oriented), "rotation": np.asarray(obb.R).tolist(),
+                       f"center_{suffix}": [round(float(c) * factor, 3) for c in obb.center]}
+    return {**out, "scale_rel_sigma": float(rel_sigma),
+            f"pixel_{suffix}": round(float(pixel_m) * factor, 3)}
 
 
 def coverage_report(

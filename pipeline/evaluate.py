@@ -11,7 +11,7 @@ Protocol (stage ``evaluate``; the paper's Table I rerender scores, made exact):
    scored in that sorted order. The draw depends only on the candidate list and the seed.
 2. **Rerender.** Each mesh is ray cast (open3d, one ray per pixel centre, the frame's
    OpenCV distortion applied: pipeline/render/mesh_render.py) into the frame's camera
-   in the reference frame (``cam_from_ref = cam_from_video @ inv(ref_from_video)``),
+   in the reference frame (``geometry.cam_from_ref``),
    unlit: texture (the decimated OBJ) or vertex colours (the full mesh.ply), background
    black (0, 0, 0).
 3. **Target.** The frame as RGB in [0, 1] (uint8 / 255) with every pixel outside the

@@ -35,6 +35,20 @@ def invert_similarity(transform: np.ndarray) -> np.ndarray:
     return make_transform(r.T, -(r.T @ t) / s, 1.0 / s)
 
 
+def cam_from_ref(cam_from_video: np.ndarray, ref_from_video: np.ndarray) -> np.ndarray:
+    """Rigid cameras [..., 4, 4] in the reference frame from cameras in a video's frame and
+    the similarity ``ref_from_video`` (x_ref = s R x_video + t): [Rc R^T | s tc - Rc R^T t].
+    The camera frame is scaled by s with the world, which changes no pixel."""
+    cfv = np.asarray(cam_from_video, float)
+    s, r, t = decompose_similarity(np.asarray(ref_from_video, float))
+    rot = cfv[..., :3, :3] @ r.T
+    out = np.zeros_like(cfv)
+    out[..., :3, :3] = rot
+    out[..., :3, 3] = s * cfv[..., :3, 3] - rot @ t
+    out[..., 3, 3] = 1.0
+    return out
+
+
 def umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool = True) -> np.ndarray:
     """Least-squares similarity ``target_from_source`` (Umeyama 1991). Points [N, 3]."""
     src = np.asarray(source, dtype=float)
@@ -110,6 +124,19 @@ def camera_centers(cam_from_world: np.ndarray) -> np.ndarray:
     r = cam_from_world[:, :3, :3]
     t = cam_from_world[:, :3, 3]
     return -np.einsum("nji,nj->ni", r, t)
+
+
+def look_at_point(cam_from_world: np.ndarray) -> np.ndarray:
+    """The point [3] closest (least squares) to every camera's optical axis [V, 4, 4]."""
+    centers = camera_centers(cam_from_world)  # [V, 3]
+    axes = cam_from_world[:, 2, :3]  # [V, 3] camera z in world (rows of R)
+    proj = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]  # [V, 3, 3]
+    a = proj.sum(0)
+    b = np.einsum("vij,vj->i", proj, centers)
+    if np.linalg.cond(a) > 1e6:  # (near) parallel axes: no convergence point
+        depth = np.median(np.linalg.norm(centers - centers.mean(0), axis=1)) + 1.0
+        return centers.mean(0) + depth * axes.mean(0)
+    return np.linalg.solve(a, b)
 
 
 def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

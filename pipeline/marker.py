@@ -198,6 +198,12 @@ class MarkerResult:
     paper: PaperScale | None = None
     reason: str | None = None  # why unscaled
     warnings: list[str] = field(default_factory=list)
+    scale_source: str = "board"  # board | cameras (metric camera file) | none (unscaled)
+
+    @property
+    def board_frame(self) -> bool:
+        """World = the board frame (z up, table z = 0): only a board gives one."""
+        return self.scaled and self.scale_source == "board"
 
     @property
     def scale_sigma(self) -> float | None:
@@ -226,6 +232,8 @@ class MarkerResult:
             "schema": SCHEMA,
             "video": self.video,
             "scaled": self.scaled,
+            "scale_source": self.scale_source,
+            "board_frame": self.board_frame,
             "reason": self.reason,
             "board": self.board.model_dump(),
             "world_from_sfm": np.asarray(self.world_from_sfm).tolist(),
@@ -259,6 +267,7 @@ class MarkerResult:
         d = self.to_dict()
         return {
             "scaled": self.scaled,
+            "scale_source": self.scale_source,
             "scale": self.scale,
             "scale_rel_sigma": self.scale_rel_sigma,
             "disagreement_rel": self.disagreement_rel,
@@ -315,9 +324,13 @@ def estimate_marker(
             "sharp and not too oblique in enough frames"
         )
         if params.required:
-            raise ReconstructionError(reason + "; or set marker.required: false to go on unscaled")
+            raise ReconstructionError(
+                reason + "; or give metric cameras (videos.<id>.cameras, cameras_unit_m), or "
+                "set marker.required: false to go on unscaled (a mesh in the reference video's "
+                "SfM units; without the board's table the masks need mask.method: box with "
+                "videos.<id>.mask_box, or given masks in videos.<id>.masks)")
         return MarkerResult(scaled=False, world_from_sfm=np.eye(4), reason=reason,
-                            warnings=warnings, **base)  # fmt: skip
+                            warnings=warnings, scale_source="none", **base)  # fmt: skip
     scale = similarity_scale(fit.world_from_sfm)
     boots = bootstrap_scales(obs, board, params, fit.obs_used) if params.bootstrap else np.zeros(0)
     used = np.isin(obs.point_ids, fit.ids[fit.inliers])[obs.obs_point]  # [O]
@@ -343,6 +356,20 @@ def estimate_marker(
         warnings=warnings,
         **base,
     )
+
+
+def camera_marker(
+    cameras: CameraSet, unit_m: float, params: MarkerParams, video: str = ""
+) -> MarkerResult:
+    """The marker result of metric cameras (``unit_m`` metres per camera-file unit): the
+    scale from the file, sigma ``params.cameras_rel_sigma``; no board, so the world keeps
+    the file's axes (no z-up table frame)."""
+    world_from_sfm = np.diag([unit_m, unit_m, unit_m, 1.0])
+    return MarkerResult(
+        video=video, scaled=True, board=params.board, world_from_sfm=world_from_sfm,
+        frames_detected=[], n_frames_searched=len(cameras), scale=float(unit_m),
+        scale_sigma_systematic=params.cameras_rel_sigma * unit_m, scale_source="cameras",
+    )  # fmt: skip
 
 
 def _points_by_index(obs: Observations, fit: Fit) -> np.ndarray:

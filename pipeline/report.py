@@ -32,6 +32,7 @@ class ReportData:
     registration: dict | None = None  # data/refined/transforms.json (register + joint field)
     mesh: dict | None = None  # data/metrics/mesh.json (coverage)
     contact_sheets: dict[str, bytes] = field(default_factory=dict)  # video -> JPEG
+    warnings: list[str] = field(default_factory=list)  # what the stages warned of, by stage
 
 
 def _fmt(x, digits: int = 4) -> str:
@@ -75,36 +76,87 @@ def evaluation_section(ev: dict) -> str:
             out += table(["", *e["axes"]], [["extents mm", *e["extents_mm"]],
                                             ["truth mm", *e["gt_extents_mm"]],
                                             ["error mm", *e["error_mm"]]])  # fmt: skip
-        if s:
+        if s and "scale_error" in s:
             out += f"<p>Scale error {100 * s['scale_error']:+.3f} % (camera centres).</p>"
+        rel = {v: x.get("relative_scale_error") for v, x in (s or {}).get("videos", {}).items()
+               if x.get("relative_scale_error") is not None}  # fmt: skip
+        if g.get("fitted_similarity"):
+            out += ("<p>Unscaled mesh: brought to the truth by the similarity of the reference "
+                    "video's camera centres onto the true ones (metres per SfM unit "
+                    f"{_fmt(g['fitted_similarity']['m_per_unit'])}): the figures above are its "
+                    "shape's.</p>")  # fmt: skip
+        if rel:
+            out += ("<p>Relative scale error of each video's registration (camera centres): "
+                    + ", ".join(f"{html.escape(v)} {100 * e:+.3f} %" for v, e in rel.items())
+                    + ".</p>")  # fmt: skip
     return out
 
 
 def dimensions_section(d: dict) -> str:
+    unit, suffix = ("mm", "mm") if d.get("scaled", True) else ("SfM units", "sfm")
     rows = []
     for box in ("upright", "oriented"):
         if box in d:
             b = d[box]
             axes = b.get("axes", ["1", "2", "3"])
-            triples = zip(axes, b["extents_mm"], b["sigma_mm"], strict=True)
+            triples = zip(axes, b[f"extents_{suffix}"], b[f"sigma_{suffix}"], strict=True)
             rows += [[box, a, e, s] for a, e, s in triples]
     note = ("<p>σ: the scale's, half a marching-cubes voxel and, for each of an extent's two "
-            f"sides, a pixel at the object ({_fmt(d['pixel_mm'])} mm), in quadrature.</p>"
-            if "pixel_mm" in d else "")  # fmt: skip
-    return table(["box", "axis", "extent mm", "σ mm"], rows) + note
+            f"sides, a pixel at the object ({_fmt(d[f'pixel_{suffix}'])} {unit}), in "
+            "quadrature.</p>" if f"pixel_{suffix}" in d else "")  # fmt: skip
+    return table(["box", "axis", f"extent {unit}", f"σ {unit}"], rows) + note
+
+
+SOURCES = {"board": "the printed board seen in the frames",
+           "cameras": "the known metric cameras (videos.<id>.cameras, cameras_unit_m)"}
+
+
+def scale_line(scale: dict | None, registration: dict | None) -> str:
+    """The report's first line: is the mesh metric, where its scale came from, and whether
+    it is a partial capture (one video, one placement)."""
+    s = scale or {}
+    if s.get("scaled", True):
+        sigma = s.get("fused_rel_sigma")
+        source = SOURCES.get(s.get("scale_source", "board"), s.get("scale_source"))
+        line = (f"scaled: true: metres, scale from {html.escape(str(source))}"
+                + (f" (relative σ {_fmt(sigma)})" if sigma else "") + ".")
+    else:
+        line = ("scaled: false: no board was found and no metric cameras were given, so the "
+                "mesh and its dimensions are in the SfM units of video "
+                f"{_fmt(s.get('reference'))}, not metres (scale_source: none).")
+    videos = (registration or {}).get("videos") or {}
+    if not s.get("scaled", True) and len(videos) > 1:
+        line += (" The other videos are in it at the relative scale their registration "
+                 "measured: " + ", ".join(
+                     f"{html.escape(v)} {_fmt(x.get('scale'), 6)} (relative σ "
+                     f"{_fmt(x.get('scale_sigma'), 2)})" for v, x in videos.items()
+                     if x.get("method") != "reference") + ".")  # fmt: skip
+    if len(videos) == 1:
+        line += (" Partial capture: one video of one placement; the side the object stood "
+                 "on (or any side no frame saw) is closed by a guess, not measured.")
+    return f'<p id="scale-line"><strong>{line}</strong></p>'
+
+
+def warnings_block(warnings: list[str]) -> str:
+    """The stages' warnings under the first line: a user must not miss them."""
+    if not warnings:
+        return ""
+    items = "".join(f"<li>{html.escape(w)}</li>" for w in warnings)
+    return f'<div id="warnings"><strong>WARNING</strong><ul>{items}</ul></div>'
 
 
 def scale_section(s: dict) -> str:
-    rows = [[v, x.get("scale"), x.get("scale_rel_sigma"), x.get("scaled")]
+    rows = [[v, x.get("scale"), x.get("scale_rel_sigma"), x.get("scaled"),
+             x.get("scale_source", "board" if x.get("scaled") else "none")]
             for v, x in s.get("videos", {}).items()]  # fmt: skip
     return (f"<p>Reference video: {_fmt(s.get('reference'))}; fused relative σ "
             f"{_fmt(s.get('fused_rel_sigma'))}.</p>"
-            + table(["video", "scale (m per SfM unit)", "relative σ", "scaled"], rows))
+            + table(["video", "scale (m per SfM unit)", "relative σ", "scaled", "source"], rows))
 
 
 def registration_section(r: dict) -> str:
     keys = ["method", "hypothesis", "iou_mean", "iou_min", "fitness", "inlier_rmse_m",
-            "scale_ratio", "scale_ratio_sigma"]  # fmt: skip
+            "scale_ratio", "scale_ratio_sigma", "scale", "scale_sigma"]  # fmt: skip
     refined = ["rotation_deg", "center_shift_mm"]  # the joint field's correction, if any
     rows = [[v, *[x.get(k) for k in keys], *[(x.get("refinement") or {}).get(k) for k in refined],
              "; ".join(map(str, x.get("warnings") or []))]
@@ -201,6 +253,8 @@ window.addEventListener('unhandledrejection', (e) => window.reportErrors.push(St
 <script>{_inline_script(d.viewer_js)}</script>
 </head><body data-viewer="pending">
 <h1>{html.escape(d.title)}</h1>
+{scale_line(d.scale, d.registration)}
+{warnings_block(d.warnings)}
 {body}
 <script type="application/octet-stream" id="glb-data">{glb}</script>
 <script>{PAGE_JS}</script>

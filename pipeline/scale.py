@@ -22,6 +22,8 @@ class VideoScale:
     scaled: bool
     scale: float | None  # metres per SfM unit
     scale_rel_sigma: float | None  # sigma / scale
+    scale_source: str = "board"  # board | cameras | none
+    board_frame: bool = True  # its world is a board frame (z up, table z = 0)
 
 
 @dataclass(frozen=True)
@@ -33,11 +35,28 @@ class FusedScale:
     fused_rel_sigma: float
     max_rel_sigma: float  # the conservative bound: the worst video
 
+    @property
+    def scaled(self) -> bool:
+        return self.videos[self.reference].scaled
+
+    @property
+    def scale_source(self) -> str:
+        return self.videos[self.reference].scale_source
+
+    @property
+    def board_frame(self) -> bool:
+        return self.videos[self.reference].board_frame
+
     def to_dict(self) -> dict:
         return {
             "reference": self.reference,
+            "scaled": self.scaled,
+            "units": "m" if self.scaled else "sfm",
+            "scale_source": self.scale_source,
+            "board_frame": self.board_frame,
             "videos": {
-                v: {"scale": s.scale, "scale_rel_sigma": s.scale_rel_sigma, "scaled": s.scaled}
+                v: {"scale": s.scale, "scale_rel_sigma": s.scale_rel_sigma, "scaled": s.scaled,
+                    "scale_source": s.scale_source, "board_frame": s.board_frame}
                 for v, s in self.videos.items()
             },
             "fused_rel_sigma": self.fused_rel_sigma,
@@ -54,15 +73,20 @@ def video_scale(video: str, marker: dict) -> VideoScale:
     except (KeyError, TypeError):
         raise InputError(f"marker result of video {video!r} has no 'scaled' flag: rerun the "
                          "marker stage") from None  # fmt: skip
+    # files written before scale_source existed: scaled meant a board
+    source = marker.get("scale_source") or ("board" if scaled else "none")
+    board_frame = bool(marker.get("board_frame", scaled and source == "board"))
     return VideoScale(video, scaled, None if scale is None else float(scale),
-                      None if rel is None else float(rel))  # fmt: skip
+                      None if rel is None else float(rel), source, board_frame)  # fmt: skip
 
 
 def fuse_scales(markers: dict[str, dict], videos: list[str], reference: str | None) -> FusedScale:
     """Per-video scales of ``videos`` (params order), the reference, the fused sigma.
 
-    A video whose board was not found (``scaled`` false) has no metric scale: its mesh
-    cannot be merged with the others at a fixed scale, so it is an error naming it.
+    Every video metric (by a board or metric cameras): the output is in metres. None of
+    them metric (no board, ``marker.required: false``): the output is in the reference
+    video's SfM units, ``scaled`` false. Some metric, some not: an error naming the
+    unscaled ones (a metric mesh cannot take in a mesh of unknown scale).
     """
     if not videos:
         raise ParamsError("no videos listed in params `videos`")
@@ -76,13 +100,19 @@ def fuse_scales(markers: dict[str, dict], videos: list[str], reference: str | No
                          "stage for every video in params `videos`")  # fmt: skip
     scales = {v: video_scale(v, markers[v]) for v in videos}
     unscaled = [v for v, s in scales.items() if not s.scaled or s.scale is None]
+    if len(unscaled) == len(videos):
+        # nothing metric: SfM units, whose scale has no sigma of its own (register measures
+        # the other videos' relative scale)
+        return FusedScale(ref, scales, 0.0, 0.0)
     if unscaled:
         reasons = "; ".join(f"{v}: {markers[v].get('reason') or 'board not found'}"
                             for v in unscaled)  # fmt: skip
         raise InputError(
-            f"video(s) {', '.join(unscaled)} have no metric scale ({reasons}): the videos can "
-            "only be merged at a known scale. Recapture with the board in view, or check "
-            "marker.board matches the printed board"
+            f"video(s) {', '.join(unscaled)} have no metric scale ({reasons}) while "
+            f"{', '.join(v for v in videos if v not in unscaled)} have one: the videos can only "
+            "be merged at one kind of scale. Recapture with the board in view, check "
+            "marker.board matches the printed board, give metric cameras "
+            "(videos.<id>.cameras_unit_m), or leave the unscaled video(s) out"
         )
     rel = np.array([s.scale_rel_sigma or 0.0 for s in scales.values()], float)
     if np.any(rel <= 0):

@@ -49,10 +49,21 @@ from pipeline.evaluate import (
     surface_metrics,
 )
 from pipeline.field.views import TrainView
-from pipeline.geometry import camera_centers, transform_points
+from pipeline.geometry import (
+    camera_centers,
+    decompose_similarity,
+    invert_similarity,
+    transform_points,
+    umeyama,
+)
 from pipeline.io.atomic import atomic_dir, atomic_file, write_json
 from pipeline.io.capture import GroundTruth, read_ground_truth
-from pipeline.io.fanin import Registration, load_registered_views, read_registration
+from pipeline.io.fanin import (
+    Registration,
+    load_registered_views,
+    read_registration,
+    reference_frame,
+)
 from pipeline.io.field import read_ply
 from pipeline.io.mesh import read_obj
 from pipeline.io.stage_inputs import read_frames, read_stage_json
@@ -120,25 +131,46 @@ def gt_camera_centers(
 
 def geometry(cfg: EvalParams, gt: GroundTruth, reg: Registration, views, frames_root: Path,
              meshes: dict[str, tuple[np.ndarray, np.ndarray]],
-             evaluated: list[tuple[str, EvalView, np.ndarray]]) -> dict:  # fmt: skip
+             evaluated: list[tuple[str, EvalView, np.ndarray]],
+             scaled: bool = True) -> dict:  # fmt: skip
     """Protocol step 5: surface errors per mesh, extents and scale errors, and the masks'
-    and the mesh's outlines against the true object's at the ``evaluated`` frames."""
+    and the mesh's outlines against the true object's at the ``evaluated`` frames. Not
+    ``scaled`` (the reference video's SfM frame and units): the meshes are first brought to
+    the truth by the similarity of the reference's camera centres onto the true ones, so
+    the figures are the shape's up to that fitted scale (``fitted_similarity``)."""
     if reg.reference not in gt.videos:
         raise InputError(f"ground truth {gt.path} has videos {sorted(gt.videos)}, not the "
                          f"reference {reg.reference!r}: set eval.ground_truth: null")  # fmt: skip
     truth = gt.object_mesh(reg.reference)
     out: dict = {"ground_truth": str(gt.path)}
+    centres = gt_camera_centers(gt, reg, views, frames_root)
+    gt_from_out = np.eye(4)
+    if not scaled:
+        if reg.reference not in centres:
+            raise InputError(f"too few frames of the reference {reg.reference!r} in the "
+                             "truth to fit the unscaled mesh to it: set eval.ground_truth: "
+                             "null")  # fmt: skip
+        gt_from_out = umeyama(*centres[reg.reference])
+        meshes = {k: (transform_points(gt_from_out, v), f) for k, (v, f) in meshes.items()}
+        out["fitted_similarity"] = {"gt_from_mesh": gt_from_out.tolist(),
+                                    "m_per_unit": decompose_similarity(gt_from_out)[0]}
     for name, (v, f) in meshes.items():
         out[name] = surface_metrics(v, f, truth.vertices, truth.triangles, cfg.gt_samples,
                                     cfg.seed, cfg.within_m)  # fmt: skip
     out["extents"] = extents_error(meshes["vertex_colors"][0], truth.vertices)
-    out["outlines_px"] = outline_offsets(evaluated, MeshRenderer(truth.vertices, truth.triangles))
-    centres = gt_camera_centers(gt, reg, views, frames_root)
+    truth_out = transform_points(invert_similarity(gt_from_out), truth.vertices)  # cameras' frame
+    out["outlines_px"] = outline_offsets(evaluated, MeshRenderer(truth_out, truth.triangles))
     if centres:
-        est = np.concatenate([e for e, _ in centres.values()])
-        true = np.concatenate([t for _, t in centres.values()])
-        out["scale"] = {**scale_error(est, true),
-                        "videos": {k: scale_error(e, t) for k, (e, t) in centres.items()}}
+        per = {k: scale_error(e, t) for k, (e, t) in centres.items()}
+        ref = per.get(reg.reference)
+        for e in per.values():  # the registration's relative scale against the truth's
+            e["relative_scale_error"] = None if ref is None else float(
+                (1.0 + ref["scale_error"]) / (1.0 + e["scale_error"]) - 1.0)
+        out["scale"] = {"videos": per}
+        if scaled:
+            est = np.concatenate([e for e, _ in centres.values()])
+            true = np.concatenate([t for _, t in centres.values()])
+            out["scale"] |= scale_error(est, true)
     return out
 
 
@@ -204,8 +236,9 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     if gt_path is not None:
         meshes = {"textured": (textured.vertices, textured.triangles),
                   "vertex_colors": (verts, faces)}  # fmt: skip
+        scaled = reference_frame(roots["markers"], reg)[0]  # else: SfM units, fit to the truth
         metrics["geometry"] = geometry(cfg, read_ground_truth(gt_path), reg, views,
-                                       roots["frames"], meshes, evaluated)  # fmt: skip
+                                       roots["frames"], meshes, evaluated, scaled)  # fmt: skip
     metrics["stage_s"] = round(time.perf_counter() - t0, 3)
     write_outputs(outputs, metrics, rows, images)
     t, g = metrics["textured"]["masked"], metrics.get("geometry")

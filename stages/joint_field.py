@@ -37,7 +37,7 @@ from pipeline.field.config import config_dict, resolve_preset
 from pipeline.field.train import train_field
 from pipeline.geometry import rotation_angle_deg
 from pipeline.io.atomic import write_json
-from pipeline.io.fanin import load_registered_views, read_registration
+from pipeline.io.fanin import load_registered_views, read_registration, reference_frame
 from pipeline.io.field import read_field, save_checkpoint
 from pipeline.io.stage_inputs import read_stage_json
 from pipeline.params import BoundsParams, JointFieldParams, load_params
@@ -113,6 +113,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     reg = read_registration(Path(inputs["register"]))
     roots = {k: Path(inputs[k]) for k in ("frames", "sfm", "markers", "masks")}
     views, counts = load_registered_views(roots, reg)
+    scaled, board_frame = reference_frame(roots["markers"], reg)  # no board: no table to end at
     cfg = resolve_preset(field)
     cfg_dict = config_dict(cfg)
     warm = warm_start_state(Path(inputs["fields"]), reg.reference, cfg_dict) if field.warm_start \
@@ -127,7 +128,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     bounds = object_bounds(  # no clip hull: only the per-video partial meshes are cut
         [v.mask for v in views], [v.intrinsics for v in views],
         np.stack([v.cam_from_world for v in views]),
-        bounds_params.model_copy(update={"clip_resolution": 0}), board_frame=True,
+        bounds_params.model_copy(update={"clip_resolution": 0}), board_frame=board_frame,
         occupancy_resolution=cfg.occupancy_resolution,
         unit_from_world=None if warm is None else np.asarray(warm[1]["unit_from_world"], float),
         other_tables=other_tables(reg.ref_from_video, reg.reference),
@@ -162,19 +163,21 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     for v, r in moved.items():
         log.info("joint_field: %s registration refined by %.3f deg, object centre moved "
                  "%.3f mm", v, r["rotation_deg"], r["center_shift_mm"])  # fmt: skip
-        if r["rotation_deg"] > LARGE_CORRECTION[0] or r["center_shift_mm"] > LARGE_CORRECTION[1]:
+        # unscaled: the shift is in thousandths of an SfM unit, not mm; only the turn is judged
+        shift = r["center_shift_mm"] if scaled else 0.0
+        if r["rotation_deg"] > LARGE_CORRECTION[0] or shift > LARGE_CORRECTION[1]:
             log.warning("joint_field: the correction of %s is large: its registration was off "
                         "by that much, or the refinement drifted (set joint_field."
                         "pose_refine_lr: 0 to compare)", v)  # fmt: skip
     write_json(outputs["register"], refined)
     times["stage"] = time.perf_counter() - t0
-    info = {"reference": reg.reference, "views_per_video": counts, "warm_start": warm is not None}
+    info = {"reference": reg.reference, "views_per_video": counts, "warm_start": warm is not None,
+            "board_frame": board_frame}
     refinement = {v: {k: round(r[k], 4) for k in ("rotation_deg", "center_shift_mm")}
                   for v, r in moved.items()}  # fmt: skip
     try:
         write_outputs(outputs, result, bounds, cfg_dict=cfg_dict, field=field, views=views,
-                      scaled=True, video="joint", key=key, resumed=resume is not None,
-                      times=times, extra_info=info,
+                      scaled=scaled, video="joint", key=key, times=times, extra_info=info,
                       extra_metrics={"refinement": refinement})  # fmt: skip
     except BaseException:  # no partial output: write_outputs removed its own
         Path(outputs["register"]).unlink(missing_ok=True)

@@ -2,7 +2,8 @@
 
 Reads the kept frames and the SfM cameras, detects the board in every registered
 frame, and writes ``world_from_sfm`` (board frame, metres) with its uncertainty,
-plus a flat metrics file for ``dvc metrics``.
+plus a flat metrics file for ``dvc metrics``. With ``videos.<id>.cameras_unit_m`` (known
+metric cameras) it writes their scale instead (``scale_source: cameras``, no board frame).
 
     python -m stages.marker --params params.yaml --video upright \\
         --in-frames data/frames/upright --in-sfm data/sfm/upright \\
@@ -23,7 +24,7 @@ from pipeline.cameras import CameraSet
 from pipeline.errors import InputError
 from pipeline.io.atomic import write_json
 from pipeline.io.stage_inputs import read_cameras, read_frames
-from pipeline.marker import MarkerResult, estimate_marker
+from pipeline.marker import MarkerResult, camera_marker, estimate_marker
 from pipeline.params import BoardParams, MarkerParams, load_params
 from stages._common import run_stage, split_paths, stage_parser
 
@@ -71,8 +72,17 @@ def detect_frames(
     return {n: d for n, d in found.items() if d is not None}
 
 
-def run(marker: MarkerParams, frames_dir: Path, sfm_dir: Path, video: str) -> MarkerResult:
+def run(marker: MarkerParams, frames_dir: Path, sfm_dir: Path, video: str,
+        cameras_unit_m: float | None = None) -> MarkerResult:
+    """The board's scale and frame; with ``cameras_unit_m`` (metric known cameras) the
+    cameras' own scale instead, and no board is searched."""
     cameras = read_cameras(sfm_dir)
+    if cameras_unit_m is not None:
+        if cameras.source.startswith("sfm"):
+            raise InputError(f"videos.{video}.cameras_unit_m is set but {sfm_dir} holds SfM "
+                             "cameras (arbitrary units): rerun the sfm stage with "
+                             f"videos.{video}.cameras, or set cameras_unit_m: null")  # fmt: skip
+        return camera_marker(cameras, cameras_unit_m, marker, video=video)
     kept = [f["name"] for f in read_frames(frames_dir)[1]]
     names = [n for n in kept if n in cameras.names]  # unregistered frames are skipped
     if not names:
@@ -85,7 +95,9 @@ def run(marker: MarkerParams, frames_dir: Path, sfm_dir: Path, video: str) -> Ma
 
 
 def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video: str) -> None:
-    result = run(params["marker"], Path(inputs["frames"]), Path(inputs["sfm"]), video)
+    videos = params.get("videos") or {}
+    unit_m = videos[video].cameras_unit_m if video in videos else None
+    result = run(params["marker"], Path(inputs["frames"]), Path(inputs["sfm"]), video, unit_m)
     data, metrics = result.to_dict(), result.metrics()
     # Both files are complete or absent: everything is computed before either is
     # written, and the marker file goes again if the metrics cannot be written.
@@ -101,6 +113,10 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video:
 def summary(result: MarkerResult) -> str:
     if not result.scaled:
         return f"UNSCALED: {result.reason}"
+    if result.scale_source == "cameras":
+        return (f"scale {result.scale:.6g} m per camera-file unit from the known cameras "
+                f"(videos.<id>.cameras_unit_m) +- {100 * result.scale_rel_sigma:.3f} %, "
+                "no board frame")  # fmt: skip
     sigma = "" if result.scale_sigma is None else f" +- {100 * result.scale_rel_sigma:.3f} %"
     return (
         f"scale {result.scale:.6g} m per SfM unit{sigma}, paper method differs by "
@@ -115,7 +131,7 @@ def cli(argv: list[str] | None = None) -> int:
     ins, outs = split_paths(args)
 
     def go() -> None:
-        main(load_params(args.params, "marker"), ins, outs, args.video)
+        main(load_params(args.params, "marker", "videos"), ins, outs, args.video)
 
     return run_stage(STAGE, args.video, go)
 

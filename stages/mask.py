@@ -3,7 +3,8 @@
 Reads the kept frames, the SfM cameras and points and the marker's board frame, and
 writes ``<out-masks>/<frame name>.png`` (0/255) for every kept frame, its
 ``manifest.json`` (per-frame area, box, usable/flag) and ``contact_sheet.jpg``, plus a
-metrics file (area over time, flagged frames).
+metrics file (area over time, flagged frames). With ``videos.<id>.masks`` (a folder of
+given masks, e.g. DTU's) it reads those, matched to the frames by source name or index.
 
     python -m stages.mask --params params.yaml --video upright \\
         --in-frames data/frames/upright --in-sfm data/sfm/upright \\
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import shutil
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -24,9 +26,9 @@ import pycolmap
 from pipeline.errors import InputError
 from pipeline.geometry import transform_points
 from pipeline.io.atomic import write_json
-from pipeline.io.masks import write_masks
+from pipeline.io.masks import read_given_masks, write_masks
 from pipeline.io.stage_inputs import read_cameras, read_frames, read_stage_json
-from pipeline.mask import MaskResult, ScenePoints, segment_video
+from pipeline.mask import MaskResult, ScenePoints, given_result, segment_video
 from pipeline.mask.sheet import contact_sheet, encode_jpeg
 from pipeline.mask.views import views_from_cameras
 from pipeline.params import MaskBox, MaskParams, load_params
@@ -64,15 +66,18 @@ def read_images(frames_dir: Path, names: list[str]) -> dict[str, np.ndarray]:
 
 
 def run(
-    p: MaskParams, box: MaskBox | None, frames_dir: Path, sfm_dir: Path, marker_path: Path
+    p: MaskParams, box: MaskBox | None, frames_dir: Path, sfm_dir: Path, marker_path: Path,
+    given: str | None = None,
 ) -> tuple[MaskResult, dict[str, np.ndarray]]:
-    """The masks of every kept frame, and the frame images (video order)."""
+    """The masks of every kept frame, and the frame images (video order); ``given``: a
+    folder of masks to read instead of segmenting (videos.<id>.masks)."""
     _, kept = read_frames(frames_dir)
     names = [f["name"] for f in kept]
     cameras = read_cameras(sfm_dir)
     marker = read_stage_json(marker_path, "marker")
     points = read_points(sfm_dir / "colmap")
-    table = bool(marker.get("scaled")) and marker.get("world_from_sfm") is not None
+    # only a board gives the table plane z = 0 (metric cameras keep their own axes)
+    table = bool(marker.get("board_frame", marker.get("scaled"))) and bool(marker.get("scaled"))
     if table:  # the board frame: metres, table z = 0
         world_from_sfm = np.asarray(marker["world_from_sfm"], float)
         cameras = cameras.transformed(world_from_sfm, units="m")
@@ -89,6 +94,12 @@ def run(
         if images[n].shape[:2] != (k.height, k.width):
             raise InputError(f"frame {n} is {images[n].shape[1]}x{images[n].shape[0]} px, its "
                              f"camera {k.width}x{k.height}: rerun sfm")  # fmt: skip
+    if given is not None:
+        t0 = time.perf_counter()
+        masks = read_given_masks(given, [f for f in kept if f["name"] in registered],
+                                 (shape[1], shape[0]))  # fmt: skip
+        result = given_result(registered, masks, shape, p, time.perf_counter() - t0)
+        return result.including(names, shape, UNREGISTERED), images
     views = views_from_cameras(cameras.subset(registered), images)
     result = segment_video(views, p, points=points, table=table, box=box)
     return result.including(names, shape, UNREGISTERED), images
@@ -98,8 +109,9 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video:
     p: MaskParams = params["mask"]
     videos = params.get("videos") or {}
     box = videos[video].mask_box if video in videos else None
+    given = videos[video].masks if video in videos else None
     result, images = run(p, box, Path(inputs["frames"]), Path(inputs["sfm"]),
-                         Path(inputs["marker"]))  # fmt: skip
+                         Path(inputs["marker"]), given)  # fmt: skip
     labels = [n.rsplit(".", 1)[0].replace("frame_", "") for n in result.names]
     sheet = contact_sheet([images[n] for n in result.names], result.masks, labels,
                           [not u for u in result.usable], p.sheet_tile_px, p.sheet_max_tiles)
@@ -112,7 +124,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video:
         shutil.rmtree(outputs["masks"], ignore_errors=True)
         raise
     m = result.metrics(video)
-    print(f"mask[{video}]: {p.method}, {m['n_usable']} of {m['n_frames']} frames usable, mean "
+    print(f"mask[{video}]: {result.method}, {m['n_usable']} of {m['n_frames']} frames usable, mean "
           f"area {100 * m['mean_area_frac']:.1f} % of the frame, {m['s_per_frame']:.2f} s/frame",
           file=sys.stderr)  # fmt: skip
 

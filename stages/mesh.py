@@ -8,11 +8,13 @@
 
 Marching cubes at ``mesh.resolution`` over the joint field's region, largest
 component, closed (checked), vertex colours by the paper's opposite-normal query, in
-metres in the reference video's board frame. ``coverage.npy``: int32 [V], how many
-frames (all videos, unoccluded, facing) see each vertex, in mesh.ply's vertex order;
-the metrics report the surface seen by fewer than ``mesh.coverage_views`` frames and
-where it faces. ``dimensions.json``: extents in mm with their sigma (the fused scale, half
-a voxel, and a pixel at the object for each side: ``object_dimensions``).
+metres in the reference video's board frame (or its metric cameras' frame; or, unscaled,
+its SfM frame and units: ``scaled`` false in dimensions.json and the metrics).
+``coverage.npy``: int32 [V], how many frames (all videos, unoccluded, facing) see each
+vertex, in mesh.ply's vertex order; the metrics report the surface seen by fewer than
+``mesh.coverage_views`` frames and where it faces. ``dimensions.json``: extents in mm with
+their sigma (the fused scale, half a voxel, and a pixel at the object for each side:
+``object_dimensions``).
 Only `mesh` params are read, so a resolution sweep reruns this stage and what follows.
 """
 
@@ -29,6 +31,7 @@ from pipeline.errors import ReconstructionError
 from pipeline.field.extract import extract_mesh, mesh_stats
 from pipeline.field.model import NeuSField
 from pipeline.field.render import OccupancyGrid
+from pipeline.geometry import cam_from_ref
 from pipeline.io.atomic import atomic_file, read_json, write_json
 from pipeline.io.fanin import read_registration
 from pipeline.io.field import read_field, write_ply
@@ -48,11 +51,9 @@ def reference_cameras(sfm_root: Path, markers_root: Path, ref_from_video: dict) 
     intrinsics, cfw = [], []
     for video, rfv in ref_from_video.items():
         cams, _ = read_board_cameras(sfm_root / video, markers_root / f"{video}.json")
-        video_from_ref = np.linalg.inv(rfv)
-        for i in range(len(cams)):
-            intrinsics.append(cams.intrinsics_of(i))
-            cfw.append(cams.cam_from_world[i] @ video_from_ref)
-    return intrinsics, np.stack(cfw)
+        intrinsics += [cams.intrinsics_of(i) for i in range(len(cams))]
+        cfw.append(cam_from_ref(cams.cam_from_world, rfv))
+    return intrinsics, np.concatenate(cfw)
 
 
 def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=None) -> None:
@@ -83,27 +84,39 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
                                p.coverage_views)  # fmt: skip
     scale = read_json(Path(inputs["scale"]))
     pixel_m = pixel_at_object_m(mesh.vertices_m.mean(0), intrinsics, cfw)
+    scaled, board_frame = bool(scale.get("scaled", True)), bool(scale.get("board_frame", True))
     dims = object_dimensions(mesh.vertices_m, float(scale["fused_rel_sigma"]), mesh.voxel_m,
-                             pixel_m)  # fmt: skip
+                             pixel_m, scaled=scaled, board_frame=board_frame)  # fmt: skip
+    dims["scale_source"] = scale.get("scale_source", "board")
+    box = dims.get("upright") or dims["oriented"]  # no board frame: no upright box
+    suffix = "mm" if scaled else "sfm"
+    single = len(reg.ref_from_video) == 1
+    dims["partial_capture"] = single  # one placement: the underside was never seen
     metrics = {**stats, "resolution": p.resolution, "color": p.color,
                "clip_to_sampled": p.clip_to_sampled, "reference": reg.reference,
                "n_cameras": len(cfw), "coverage": coverage,
-               "dimensions_mm": dims["upright"]["extents_mm"],
+               "scaled": scaled, "units": "m" if scaled else "sfm",
+               "scale_source": dims["scale_source"], "n_videos": len(reg.ref_from_video),
+               "partial_capture": single, f"dimensions_{suffix}": box[f"extents_{suffix}"],
                "mesh_s": round(t_mesh, 2),
                "wall_s": round(time.perf_counter() - t0, 2)}  # fmt: skip
     write_all(outputs, mesh, counts, dims, metrics)
     print(f"mesh: {stats['faces']} faces, closed {stats['closed']}, crossing face pairs "
-          f"{stats['self_intersecting_pairs']}, upright extents "
-          f"{dims['upright']['extents_mm']} mm (+- {dims['upright']['sigma_mm']}), "
-          f"unobserved {100 * coverage['unobserved_area_frac']:.1f} % of the area",
-          file=sys.stderr)  # fmt: skip
+          f"{stats['self_intersecting_pairs']}, {'upright' if board_frame else 'oriented'} "
+          f"extents {box[f'extents_{suffix}']} {dims['units']} (+- {box[f'sigma_{suffix}']}, "
+          f"scale from {dims['scale_source']}), unobserved "
+          f"{100 * coverage['unobserved_area_frac']:.1f} % of the area"
+          + ("; one video: a partial capture" if single else ""), file=sys.stderr)  # fmt: skip
 
 
 def write_all(outputs: dict[str, Path], mesh, counts: np.ndarray, dims: dict, metrics: dict):
     """Every output or none (a failure removes what was written)."""
     paths = [Path(outputs[k]) for k in OUTPUTS]
     try:
-        write_ply(outputs["mesh"], mesh.vertices_m, mesh.faces, mesh.colors, mesh.normals)
+        write_ply(outputs["mesh"], mesh.vertices_m, mesh.faces, mesh.colors, mesh.normals,
+                  comments=[f"scaled {str(metrics['scaled']).lower()}",
+                            f"units {metrics['units']}",
+                            f"scale_source {metrics['scale_source']}"])  # fmt: skip
         with atomic_file(outputs["coverage"], "wb") as f:
             np.save(f, counts.astype(np.int32))
         write_json(outputs["dimensions"], dims)

@@ -3,10 +3,12 @@
     python -m stages.scale --params params.yaml --in-markers data/markers \\
         --out-scale data/fused/scale.json
 
-Reads data/markers/<v>.json of every video in params `videos`; a video whose board was not
-found is an error naming it. The reference (``scale.reference``, default the first video)
-defines the output frame: its board frame, z up, metres. Whether the videos' scales agree is
-measured by the register stage (``scale_ratio`` against the sigma computed here).
+Reads data/markers/<v>.json of every video in params `videos`. The reference
+(``scale.reference``, default the first video) defines the output frame: its board frame, z
+up, metres; its metric cameras' frame (``scale_source: cameras``); or, when no video has a
+scale (no board, ``marker.required: false``), its SfM frame and units (``scaled: false``).
+Some videos scaled and some not is an error naming them. Whether the videos' scales agree
+is measured by the register stage (``scale_ratio`` against the sigma computed here).
 """
 
 from __future__ import annotations
@@ -32,7 +34,12 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
                for v in videos if (markers_dir / f"{v}.json").exists()}  # fmt: skip
     fused = fuse_scales(markers, videos, params["scale"].reference)
     write_json(outputs["scale"], fused.to_dict())
-    parts = ", ".join(f"{v} {s.scale:.6g} +- {100 * (s.scale_rel_sigma or 0):.3f} %"
+    if not fused.scaled:
+        print(f"scale: UNSCALED (no board, no metric cameras): output in the SfM units of "
+              f"{fused.reference}", file=sys.stderr)  # fmt: skip
+        return
+    parts = ", ".join(f"{v} {s.scale:.6g} ({s.scale_source}) +- "
+                      f"{100 * (s.scale_rel_sigma or 0):.3f} %"
                       for v, s in fused.videos.items())  # fmt: skip
     print(f"scale: reference {fused.reference}; {parts}; fused +- "
           f"{100 * fused.fused_rel_sigma:.3f} %", file=sys.stderr)  # fmt: skip

@@ -12,7 +12,7 @@ colour MLP along -normal (the paper's colour); ``frames`` = the best unoccluded
 frames of every registered video blended (pipeline/texture/frames.py), texels no
 frame sees take the field's colour; ``auto`` = frames (the benchmark,
 benchmarks/bench_texture.py, scores it higher: label text stays readable). Cameras
-go to the reference frame with ``cam_from_ref = cam_from_video @ inv(ref_from_video)``.
+go to the reference frame by ``geometry.cam_from_ref`` (rigid, also for a similarity).
 The metrics rerender the textured and the vertex-coloured mesh into ``eval_views``
 frames (frames the bake used: a consistency check, not a held-out score).
 """

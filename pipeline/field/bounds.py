@@ -37,7 +37,7 @@ from scipy import ndimage
 from pipeline.cameras import Intrinsics
 from pipeline.carve import carve_coarse_to_fine
 from pipeline.errors import InputError, ReconstructionError
-from pipeline.geometry import camera_centers, make_transform
+from pipeline.geometry import camera_centers, look_at_point, make_transform
 from pipeline.hull import VoxelGrid, hull_bounds, largest_component
 from pipeline.params import BoundsParams
 
@@ -80,19 +80,6 @@ class ObjectBounds:
             "keep_plane_unit": None if self.keep_plane_unit is None
             else np.asarray(self.keep_plane_unit, float).tolist(),
         }
-
-
-def look_at_point(cam_from_world: np.ndarray) -> np.ndarray:
-    """The point [3] closest (least squares) to every camera's optical axis [V, 4, 4]."""
-    centers = camera_centers(cam_from_world)  # [V, 3]
-    axes = cam_from_world[:, 2, :3]  # [V, 3] camera z in world (rows of R)
-    proj = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]  # [V, 3, 3]
-    a = proj.sum(0)
-    b = np.einsum("vij,vj->i", proj, centers)
-    if np.linalg.cond(a) > 1e6:  # (near) parallel axes: no convergence point
-        depth = np.median(np.linalg.norm(centers - centers.mean(0), axis=1)) + 1.0
-        return centers.mean(0) + depth * axes.mean(0)
-    return np.linalg.solve(a, b)
 
 
 def search_box(

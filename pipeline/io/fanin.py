@@ -10,14 +10,16 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.field.views import TrainView
+from pipeline.geometry import cam_from_ref
 from pipeline.io.stage_inputs import read_stage_json
-from pipeline.io.views import load_views
+from pipeline.io.views import load_views, read_board_frame
 
 
 @dataclass
 class Registration:
     reference: str
-    ref_from_video: dict[str, np.ndarray]  # video -> [4, 4] rigid, metres (reference first)
+    # video -> [4, 4] (reference first): rigid in metres; a similarity between unscaled videos
+    ref_from_video: dict[str, np.ndarray]
     scores: dict[str, dict]
 
     @property
@@ -44,23 +46,34 @@ def read_registration(path: str | Path) -> Registration:
 def load_registered_views(
     roots: dict[str, Path], registration: Registration
 ) -> tuple[list[TrainView], dict[str, int]]:
-    """Views of every registered video, cameras in the reference frame (cam_from_ref =
-    cam_from_video @ video_from_ref), ``video`` set; and the number of views per video.
+    """Views of every registered video, cameras in the reference frame (rigid, by
+    ``geometry.cam_from_ref``: ``ref_from_video`` is a similarity between unscaled videos),
+    ``video`` set; and the number of views per video.
 
-    roots: "frames", "sfm", "markers", "masks" folders holding one entry per video."""
+    roots: "frames", "sfm", "markers", "masks" folders holding one entry per video. The
+    videos are all metric or all in SfM units (the scale stage's check)."""
     views: list[TrainView] = []
     counts: dict[str, int] = {}
+    kinds: dict[str, bool] = {}
     for video, ref_from_video in registration.ref_from_video.items():
         vs, _, scaled = load_views(roots["frames"] / video, roots["sfm"] / video,
                                    roots["markers"] / f"{video}.json",
                                    roots["masks"] / video)  # fmt: skip
-        if not scaled:
-            raise InputError(f"video {video} has no metric scale (no board found): the fan-in "
-                             "needs every video in metres")  # fmt: skip
-        video_from_ref = np.linalg.inv(ref_from_video)
+        kinds[video] = scaled
+        if len(set(kinds.values())) > 1:
+            raise InputError(f"videos {', '.join(v for v, s in kinds.items() if not s)} have no "
+                             "metric scale, the others do: rerun the scale stage, which names "
+                             "the problem")  # fmt: skip
         for v in vs:
-            v.cam_from_world = np.asarray(v.cam_from_world, float) @ video_from_ref
+            v.cam_from_world = cam_from_ref(v.cam_from_world, ref_from_video)
             v.video = video
         views += vs
         counts[video] = len(vs)
     return views, counts
+
+
+def reference_frame(markers_dir: Path, registration: Registration) -> tuple[bool, bool]:
+    """(scaled, board_frame) of the output world: the reference video's marker result."""
+    path = Path(markers_dir) / f"{registration.reference}.json"
+    scaled = bool(read_stage_json(path, "marker").get("scaled", False))
+    return scaled, read_board_frame(path)

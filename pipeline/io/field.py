@@ -89,14 +89,26 @@ def read_field(field_dir: str | Path) -> tuple[dict, dict]:
     return state, info
 
 
+def _add_comments(path: Path, comments: list[str]) -> None:
+    """Insert ``comment`` lines after the PLY header's format line."""
+    data = path.read_bytes()
+    end = data.index(b"end_header\n")
+    lines = data[:end].split(b"\n")
+    extra = [f"comment {c}".encode("ascii") for c in comments if "\n" not in c]
+    lines[2:2] = extra  # after "ply" and "format ..."
+    path.write_bytes(b"\n".join(lines) + data[end:])
+
+
 def write_ply(
     path: str | Path,
     vertices: np.ndarray,  # [V, 3]
     faces: np.ndarray,  # [F, 3]
     colors: np.ndarray | None = None,  # [V, 3] in [0, 1]
     normals: np.ndarray | None = None,  # [V, 3]
+    comments: list[str] | None = None,
 ) -> None:
-    """Binary PLY with vertex colours (open3d), written atomically."""
+    """Binary PLY with vertex colours (open3d), written atomically; ``comments``: header
+    comment lines (e.g. ``scaled false``), which PLY readers skip."""
     mesh = o3d.geometry.TriangleMesh(
         o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
         o3d.utility.Vector3iVector(np.asarray(faces, np.int32)),
@@ -112,6 +124,8 @@ def write_ply(
     try:
         if not o3d.io.write_triangle_mesh(tmp, mesh, write_ascii=False, compressed=False):
             raise OSError(f"open3d could not write {path}")
+        if comments:
+            _add_comments(Path(tmp), comments)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:

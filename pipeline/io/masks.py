@@ -79,3 +79,53 @@ def read_masks(
 def _png_name(frame_name: str) -> str:
     # Frame images are PNGs already; keep the same name, force .png for anything else.
     return frame_name if frame_name.lower().endswith(".png") else Path(frame_name).stem + ".png"
+
+
+GIVEN_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def match_given_masks(files: list[str], frames: list[dict]) -> dict[str, str]:
+    """Frame name -> given mask file name: by the stem of the frame's source image, then of
+    its own name; masks named by bare indices (DTU's ``000.png``) by its ``source_index``.
+    Never by position: a wrong match would train on another view's silhouette."""
+    by_stem = {Path(f).stem: f for f in files}
+    indexed = bool(files) and all(Path(f).stem.isdigit() for f in files)
+    by_index = {int(Path(f).stem): f for f in files} if indexed else {}
+    out = {}
+    for f in frames:
+        hit = by_stem.get(Path(f.get("source_name") or f["name"]).stem) or by_stem.get(
+            Path(f["name"]).stem)
+        if hit is None and f.get("source_index") is not None:
+            hit = by_index.get(int(f["source_index"]))
+        if hit is not None:
+            out[f["name"]] = hit
+    return out
+
+
+def read_given_masks(
+    folder: str | Path, frames: list[dict], size_px: tuple[int, int]
+) -> dict[str, np.ndarray]:
+    """{frame name: bool [H, W]} of the frames that have a given mask in ``folder``
+    (``videos.<id>.masks``), resized to the frames' ``size_px`` (w, h) by area (> half)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"given masks folder {folder} not found (videos.<id>.masks)")
+    files = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in GIVEN_EXTS)
+    matched = match_given_masks(files, frames)
+    if not matched:
+        raise InputError(
+            f"{folder}: no mask matches any frame (masks {', '.join(files[:3])}...; frames' "
+            f"sources {', '.join(str(f.get('source_name')) for f in frames[:3])}...): name "
+            "them like the source images or by their index"
+        )
+    out = {}
+    for name, file in matched.items():
+        image = cv2.imread(str(folder / file), cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            raise InputError(f"given mask {folder / file} is unreadable")
+        if image.shape[1] * size_px[1] != image.shape[0] * size_px[0]:
+            raise InputError(f"given mask {folder / file} is {image.shape[1]}x{image.shape[0]} "
+                             f"px, the frames {size_px[0]}x{size_px[1]}: not the same aspect")
+        grey = cv2.resize(image.astype(np.float32) / 255, size_px, interpolation=cv2.INTER_AREA)
+        out[name] = grey > 0.5
+    return out

@@ -26,6 +26,15 @@ def read_board_cameras(sfm_dir: Path, marker_path: Path) -> tuple[CameraSet, boo
     return cams.transformed(world_from_sfm, units="m" if scaled else cams.units), scaled
 
 
+def read_board_frame(marker_path: Path) -> bool:
+    """Whether the marker stage's world is a board frame (z up, table z = 0): a board's,
+    not metric cameras' own axes nor an unscaled SfM frame."""
+    marker = read_stage_json(marker_path, "marker")
+    scaled = bool(marker.get("scaled", False))
+    # files written before board_frame existed: scaled meant a board
+    return bool(marker.get("board_frame", scaled))
+
+
 def load_views(
     frames_dir: Path, sfm_dir: Path, marker_path: Path, masks_dir: Path
 ) -> tuple[list[TrainView], CameraSet, bool]:

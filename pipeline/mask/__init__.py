@@ -210,3 +210,16 @@ def segment_video(
     check_video(names, flags, p)
     return MaskResult(p.method, names, masks, flags, stats, agreement, prompt, rounds,
                       time.perf_counter() - t0)  # fmt: skip
+
+
+def given_result(names: list[str], given: dict[str, np.ndarray], shape: tuple[int, int],
+                 p: MaskParams, wall_s: float = 0.0) -> MaskResult:
+    """The result of given masks (``videos.<id>.masks``) over ``names`` (video order), flagged
+    like segmented ones; frames without one are empty and unusable."""
+    empty = np.zeros(shape, bool)
+    masks = [given.get(n, empty) for n in names]
+    stats = [mask_stats(m) for m in masks]
+    flags = [f if n in given else "no given mask for this frame"
+             for n, f in zip(names, flag_frames(stats, None, p), strict=True)]  # fmt: skip
+    check_video(names, flags, p)
+    return MaskResult("given", list(names), masks, flags, stats, None, None, [], wall_s)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from pipeline.params.base import Section
 
@@ -31,8 +31,22 @@ class VideoParams(Section):
     # Known cameras instead of SfM: a transforms.json (nerfstudio / instant-ngp),
     # a COLMAP model folder, or an IDR/NeuS cameras_sphere.npz. None runs SfM.
     cameras: str | None = None
+    # Metres per unit of the `cameras` file when its world is metric (DTU's
+    # cameras_sphere.npz: 0.001, mm; a metric COLMAP model or transforms.json: 1.0): the
+    # marker stage then takes the scale from the cameras and needs no board. None: not metric.
+    cameras_unit_m: float | None = Field(None, gt=0)
     # Box prompt for the mask stage (`neuralmeshing select-box <id>` writes it).
     mask_box: MaskBox | None = None
+    # A folder of given object masks (one image per frame, named like the source images or
+    # by their index, e.g. DTU's mask/000.png): the mask stage reads them instead of segmenting.
+    masks: str | None = None
+
+    @model_validator(mode="after")
+    def _unit_needs_cameras(self) -> VideoParams:
+        if self.cameras_unit_m is not None and not self.cameras:
+            raise ValueError("cameras_unit_m is set but cameras is null: name the cameras file "
+                             "whose units it gives, or set cameras_unit_m: null")
+        return self
 
 
 class FramesParams(Section):
@@ -46,6 +60,10 @@ class FramesParams(Section):
     blur_window: int = Field(7, ge=3)
     blur_min_ratio: float = Field(0.6, ge=0, le=1)
     image_ext: Literal["png", "jpg"] = "png"
+    # Share of a video's frames (its declared count, plus slots in holes in time) that
+    # may fail to decode and only warn: more is an error. Not 0, so a long video that
+    # drops a frame or two, or a container whose count is a duration estimate, still runs.
+    max_missing_frac: float = Field(0.02, ge=0, lt=1)
 
 
 class SfmParams(Section):
@@ -91,6 +109,9 @@ class MarkerParams(Section):
     # board-local and camera-centre scales sees all of it. 2e-4 covers the
     # errors measured on our synthetic captures (docs/benchmarks.md).
     systematic_rel_sigma: float = Field(2e-4, ge=0)
+    # The scale's relative sigma when it comes from metric cameras (videos.<id>.
+    # cameras_unit_m), not a board: a calibration target's own size is known to about this.
+    cameras_rel_sigma: float = Field(1e-3, ge=0)
     seed: int = 0
 
 
@@ -174,9 +195,58 @@ class SynthParams(Section):
     motion_blur: float = Field(0.0, ge=0, le=1, description="shutter fraction of frame time")
     exposure_jitter: float = Field(0.0, ge=0, le=0.5)
     supersample: int = Field(2, ge=1, le=4)
-    video_codec: Literal["mp4v", "vp9", "ffv1"] = Field(
+    video_codec: Literal["mp4v", "vp9", "ffv1", "h264"] = Field(
         "mp4v",
         description="mp4v: lossy MPEG-4, fast (~30 dB PSNR on the table texture); vp9: same "
-        "quality at half the size, ~20x slower to encode (the committed demo); ffv1: lossless",
+        "quality at half the size, ~20x slower to encode (the committed demo); ffv1: lossless; "
+        "h264: libx264 through imageio-ffmpeg's ffmpeg, as phones store video",
+    )
+    bitrate_kbps: float | None = Field(
+        None, gt=0, description="h264 only: target bitrate (a phone: ~8000 at 720p, ~16000 at "
+        "1080p); None: libx264's constant quality default. OpenCV's codecs ignore it"
+    )
+    rotate_metadata_deg: Literal[0, 90, 180, 270] = Field(
+        0, description="container rotation tag (clockwise, as a phone writes it): the frames "
+        "are stored turned back by it; width_px x height_px and the ground truth are those of "
+        "the upright frames a player shows (portrait phone: 1080 x 1920 with 90)"
+    )
+    orbit_deg: float = Field(380.0, gt=0, le=720, description="azimuth swept by the orbit")
+    # lighting
+    light: Literal["soft", "hard", "two"] = Field(
+        "soft", description="soft: one diffuse light, no cast shadows; hard: one directional "
+        "light with cast shadows on table, board and object; two: two shadow-casting lights"
+    )
+    light_azimuth_deg: float = Field(
+        0.0, description="turn of the light(s) about the vertical from the default direction"
+    )
+    light_turn_deg: float = Field(
+        0.0, description="added to light_azimuth_deg per placement index (placements lit "
+        "from other sides)"
+    )
+    gloss: float = Field(
+        0.0, ge=0, le=1, description="Blinn-Phong specular weight on the object (0: matte)"
+    )
+    white_balance_drift: float = Field(
+        0.0, ge=0, le=0.3, description="largest red/blue gain change along a video: gains "
+        "1 + d w(t), 1, 1 - d w(t) with w a smooth drift reaching +-1"
+    )
+    # scene
+    table: Literal["textured", "plain", "cloth"] = Field(
+        "textured", description="textured: multi-scale terrazzo; plain: low-texture laminate; "
+        "cloth: a gingham tablecloth"
+    )
+    distractors: int = Field(
+        0, ge=0, le=8, description="other boxes and cans on the table near the board: in the "
+        "frames, not in the ground-truth mesh or masks"
+    )
+    object_xy_m: tuple[float, float] | None = Field(
+        None, description="object centre on the table in the board frame (over the paper's "
+        "edge: the object hides part of the board; far away: board offset); None: beside "
+        "the board's +x edge"
+    )
+    board_visible_frac: float = Field(
+        1.0, gt=0, le=1, description="approximate share of frames with the whole board in "
+        "view: below 1 the camera turns towards the object, away from the board, over the "
+        "rest of the orbit"
     )
     seed: int = 0

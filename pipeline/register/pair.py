@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from pipeline.errors import ReconstructionError
+from pipeline.geometry import similarity_scale, umeyama
 from pipeline.register.align import (
     dedupe,
     from_point_pairs,
@@ -35,6 +36,7 @@ from pipeline.register.align import (
 from pipeline.register.cloud import PartialMesh, preprocess, sample_surface
 from pipeline.register.features import (
     FeatureCloud,
+    count_places,
     feature_cloud,
     match_features,
     supported_places,
@@ -52,6 +54,7 @@ from pipeline.register.validate import (
 )
 
 REFINE_MARGIN = 0.15  # silhouette refinement moves IoU by a few hundredths, not by this
+MATCHED_SCALE_PASSES = 3  # inliers re-picked by the similarity: the ratio then stops moving
 RAYS_IOU_DROP = 0.02  # a shift by the rays that loses more silhouette IoU is not kept
 
 
@@ -95,6 +98,7 @@ class PairResult:
     wall_s: float = 0.0
     warnings: list[str] = field(default_factory=list)
     ray_fit: dict | None = None  # the fine fit by the matches' rays, and whether it was kept
+    feature_scale_ratio: float | None = None  # ref / video by the matched keypoints the fit maps
 
 
 def _clouds(side: VideoSide, p, voxel_m: float):
@@ -232,9 +236,12 @@ def _features(ref: VideoSide, video: VideoSide, sil_ref: Silhouettes, sil_vid: S
 
 
 def register_pair(
-    ref: VideoSide, video: VideoSide, p, points: list[tuple[np.ndarray, np.ndarray]] | None = None
+    ref: VideoSide, video: VideoSide, p, points: list[tuple[np.ndarray, np.ndarray]] | None = None,
+    check_iou: bool = True,
 ) -> PairResult:
-    """``p``: RegisterParams. ``points``: [(ref_xyz, video_xyz), ...] for the manual path."""
+    """``p``: RegisterParams. ``points``: [(ref_xyz, video_xyz), ...] for the manual path.
+    ``check_iou`` false: a best fit below ``min_iou`` is returned, not an error (the
+    rounds of an unscaled pair, whose early scale is still off: unscaled.py)."""
     t0 = time.perf_counter()
     diag = ref.mesh.diagonal_m()
     fine_voxel = p.icp_voxel_fraction * diag
@@ -311,7 +318,7 @@ def register_pair(
     if feats is not None and p.feature_refine != "off":  # after the manual points too
         hyps[0], ray_fit = _by_rays(hyps[0], feats, p, sil_ref, sil_vid, ref.views, video.views)
     best = hyps[0]
-    if best.iou_mean < p.min_iou:
+    if check_iou and best.iou_mean < p.min_iou:
         how = "the picked points" if points else f"{len(hyps)} hypotheses"
         raise ReconstructionError(
             f"registration of video {video.name!r} onto {ref.name!r} failed: the best of "
@@ -322,8 +329,28 @@ def register_pair(
             video=video.name,
         )
     scale = scale_icp(vid_fine, ref_fine, best.ref_from_video, dists[-1], p.icp_max_iterations)
+    feat_scale = None if feats is None else matched_scale(*feats, best.ref_from_video, p)
     return PairResult(video.name, "manual" if points else "auto", best, hyps, scale, points_rms,
-                      time.perf_counter() - t0, [warn] if warn else [], ray_fit)  # fmt: skip
+                      time.perf_counter() - t0, [warn] if warn else [], ray_fit,
+                      feat_scale)  # fmt: skip
+
+
+def matched_scale(ref: FeatureCloud, video: FeatureCloud, pairs: np.ndarray,
+                  ref_from_video: np.ndarray, p) -> float | None:  # fmt: skip
+    """Relative scale ref / video of the matched keypoints that the fit maps within
+    ``feature_tol_m`` (a similarity of those points), where they hold ``feature_min_places``
+    places; None otherwise. They lie on what both videos saw of the print, so unlike the
+    free-scale ICP it is not pulled by the surfaces the fields closed by a guess."""
+    if not len(pairs):
+        return None
+    t = np.asarray(ref_from_video, float)
+    vid, near = video.points[pairs[:, 1]], ref.points[pairs[:, 0]]
+    for _ in range(MATCHED_SCALE_PASSES):  # matches picked by the rigid fit favour a ratio of 1
+        ok = np.linalg.norm(vid @ t[:3, :3].T + t[:3, 3] - near, axis=1) < p.feature_tol_m
+        if count_places(near[ok], p.feature_tol_m) < p.feature_min_places:
+            return None
+        t = umeyama(vid[ok], near[ok])
+    return similarity_scale(t)
 
 
 def _by_rays(best: Hypothesis, feats, p, sil_ref: Silhouettes, sil_vid: Silhouettes,

@@ -25,11 +25,13 @@ class ViewSet:
     cam_from_world: np.ndarray  # [N, 4, 4]
     masks: list[np.ndarray]  # bool [h, w] per view
     images: list[np.ndarray] | None = None  # float32 [h, w] luminance in [0, 1] per view
+    board_frame: bool = True  # its world has the table at z = 0, hiding what lies below
 
     @classmethod
     def build(cls, intrinsics: list[Intrinsics], cam_from_world: np.ndarray,
               masks: list[np.ndarray], n_views: int, max_side_px: int,
-              images: list[np.ndarray] | None = None) -> ViewSet:  # fmt: skip
+              images: list[np.ndarray] | None = None,
+              board_frame: bool = True) -> ViewSet:  # fmt: skip
         """Every k-th of the views (``n_views`` evenly spread), masks (and grey ``images``,
         uint8 [H, W] or [H, W, 3] RGB) and cameras resized so the long side is at most
         ``max_side_px`` (area resampling, masks then > 0.5)."""
@@ -52,7 +54,7 @@ class ViewSet:
                     g = cv2.resize(g, (ks.width, ks.height), interpolation=cv2.INTER_AREA)
                 images_out.append(g)
         return cls(intr_out, np.asarray(cam_from_world, float)[pick.astype(int)], masks_out,
-                   images_out if images is not None else None)  # fmt: skip
+                   images_out if images is not None else None, board_frame)  # fmt: skip
 
 
 LUMA = np.array([0.299, 0.587, 0.114])  # Rec. 601 luminance of RGB
@@ -107,8 +109,9 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
 
 def silhouette_ious(sil: Silhouettes, views: ViewSet, views_from_mesh: np.ndarray) -> np.ndarray:
     """IoU [N] of the mesh rendered in each view (mesh frame -> views' world by the 4x4)."""
+    hides = views_from_mesh if views.board_frame else None  # no board: no table to hide behind
     return np.array([
-        iou(sil.render(k, c @ views_from_mesh, views_from_mesh), m)
+        iou(sil.render(k, c @ views_from_mesh, hides), m)
         for k, c, m in zip(views.intrinsics, views.cam_from_world, views.masks, strict=True)
     ])  # fmt: skip
 
