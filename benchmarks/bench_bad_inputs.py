@@ -133,11 +133,24 @@ def _wrong_board(required: bool) -> Edit:
     return edit
 
 
+def _unscaled_with_boxes(root: Path, p: dict) -> None:
+    """No board found, marker.required false, and the masks' box drawn in one frame per
+    video (the boxes a user would draw, here the true masks' bounding boxes)."""
+    _wrong_board(False)(root, p)
+    p["mask"]["method"] = "box"
+    for vid in p["videos"]:
+        mask = cv2.imread(str(root / f"data/capture/masks/{vid}/frame_000010.png"), 0)
+        ys, xs = np.nonzero(mask)
+        box = [int(xs.min()) - 4, int(ys.min()) - 4, int(xs.max()) + 4, int(ys.max()) + 4]
+        p["videos"][vid]["mask_box"] = {"frame": "frame_000010.png", "box_px": box}
+
+
 def _other_object(root: Path, p: dict) -> None:
     """The flipped video films another object (a can instead of the box)."""
     out = root / "data" / "capture" / "other"
     subprocess.run([sys.executable, "-m", "pipeline.cli", "synth", "--out", str(out),
-                    "--videos", "flipped", "-S", "synth.object=procedural:can"],
+                    "--videos", "flipped", "-S", "synth.placements=[flipped]",
+                    "-S", "synth.object=procedural:can"],
                    cwd=root, env=git_env(), check=True, capture_output=True)  # fmt: skip
     p["videos"]["flipped"]["path"] = "data/capture/other/flipped.mp4"
 
@@ -168,7 +181,9 @@ CASES = [
     Case("no_board_required", "marker.board 10 x 7 squares (the print has 12 x 9), "
          "marker.required: true", _wrong_board(True), ("marker@upright",)),  # fmt: skip
     Case("no_board_unscaled", "the same board mismatch, marker.required: false (both videos)",
-         _wrong_board(False), ("scale",)),  # fmt: skip
+         _wrong_board(False), ("mask@upright",)),  # fmt: skip
+    Case("no_board_box_masks", "no board found, marker.required: false, mask.method: box "
+         "with a box drawn in one frame per video", _unscaled_with_boxes, ("register",)),
     Case("two_objects", "the flipped video films another object (a can)", _other_object,
          ("register",)),  # fmt: skip
     Case("interrupted", "Ctrl-C (SIGINT) 5 s into sfm@upright", _nothing, ("sfm@upright",),
@@ -234,7 +249,8 @@ def write_table(rows: list[dict], path: Path) -> None:
             "project per row, `dvc repro` of the targets from nothing; seconds from its start "
             f"to its end, on a {os.cpu_count()}-core CPU machine). rc 0 rows are inputs that "
             "must work; `files left` counts the files under data/ besides the capture (the "
-            "outputs of the stages before the failing one included).", "",
+            "outputs of the stages before the failing one included). rc is `dvc repro`'s: 255 "
+            "when a stage failed (the stage itself exits 2, or 128 + the signal).", "",
             "| input | `dvc repro` | rc | s | files left | message |",
             "|---|---|---|---|---|---|"]  # fmt: skip
     body = [f"| {r['input']} | {' '.join(r['targets'])} | {r['rc']} | {r['seconds']:.0f} | "
@@ -247,19 +263,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default="", help="run the cases whose name holds this")
     args = ap.parse_args(argv)
     results_path = REPO / "benchmarks/results/bad_inputs.json"
-    old = {r["case"]: r for r in json.loads(results_path.read_text())} if (
-        results_path.exists()) else {}  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="nm_bad_") as tmp:
         for case in CASES:
             if args.only in case.name:
-                old[case.name] = run_case(case, Path(tmp))
-                r = old[case.name]
+                r = run_case(case, Path(tmp))
                 print(f"{case.name}: rc {r['rc']} in {r['seconds']} s: {r['message']}",
                       flush=True)  # fmt: skip
+                save(results_path, r)
+    return 0
+
+
+def save(results_path: Path, record: dict) -> None:
+    """Merge one case's record into the results (read again: runs of other cases may have
+    written since) and regenerate the table."""
+    old = {r["case"]: r for r in json.loads(results_path.read_text())} if (
+        results_path.exists()) else {}  # fmt: skip
+    old[record["case"]] = record
     rows = [old[c.name] for c in CASES if c.name in old]
     results_path.write_text(json.dumps(rows, indent=1) + "\n")
     write_table(rows, REPO / "docs/bad_inputs.md")
-    return 0
 
 
 if __name__ == "__main__":
