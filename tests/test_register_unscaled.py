@@ -125,7 +125,7 @@ def test_register_unscaled_recovers_the_relative_scale():
     assert res.scale == pytest.approx(true_scale, rel=5e-3), (res.scale, res.rounds)
     assert decompose_similarity(res.ref_from_video)[0] == pytest.approx(res.scale)
     assert 2 <= len(res.rounds) <= 4 and abs(res.rounds[-1]["scale_ratio"] - 1) < 2e-3
-    # the orbits' distances differ by ~4 %: the nominal scales alone are that far off
+    # the orbits' distances differ: the nominal scales alone do not give the scale
     assert res.rounds[0]["scale"] != pytest.approx(true_scale, rel=0.01)
     assert p.scale_sigma_floor <= res.scale_sigma < 0.01
     rot = rotation_angle_deg(decompose_similarity(res.ref_from_video)[1]
@@ -154,7 +154,7 @@ UNSCALED = {"scaled": False, "scale": None, "scale_rel_sigma": None, "scale_sour
             "board_frame": False, "world_from_sfm": np.eye(4).tolist()}
 
 
-@pytest.mark.slow  # the default search on both videos' frames, a few rounds: ~1-2 min
+@pytest.mark.slow  # the default search on both videos' frames, a few rounds
 def test_register_stage_on_unscaled_videos(tmp_path):
     """The register stage on stage-layout inputs: the true cameras, masks and meshes of
     both videos in made-up SfM frames (3 and 0.5 units per metre), markers unscaled.

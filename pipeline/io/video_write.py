@@ -13,10 +13,8 @@ import numpy as np
 
 from pipeline.errors import InputError
 
-# OpenCV's FFmpeg writer: 'mp4v' is MPEG-4 Part 2 with a fixed quantiser (this backend
-# ignores the bitrate and quality properties), ~30 dB PSNR on the busy table texture;
-# 'FFV1' in the same .mp4 container is lossless (~5x larger, ~4x slower to encode).
-# Numbers: tests/test_synth.py.
+# OpenCV's FFmpeg writer (it ignores bitrate and quality: mp4v is lossy, FFV1 lossless;
+# the codecs' quality and size are in docs/decisions.md, `synth.video_codec`).
 FOURCC = {"mp4v": "mp4v", "vp9": "vp09", "ffv1": "FFV1"}
 
 

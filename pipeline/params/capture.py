@@ -197,9 +197,9 @@ class SynthParams(Section):
     supersample: int = Field(2, ge=1, le=4)
     video_codec: Literal["mp4v", "vp9", "ffv1", "h264"] = Field(
         "mp4v",
-        description="mp4v: lossy MPEG-4, fast (~30 dB PSNR on the table texture); vp9: same "
-        "quality at half the size, ~20x slower to encode (the committed demo); ffv1: lossless; "
-        "h264: libx264 through imageio-ffmpeg's ffmpeg, as phones store video",
+        description="mp4v: lossy MPEG-4, fast; vp9: smaller at the same quality, slow to "
+        "encode (the committed demo); ffv1: lossless; h264: libx264 through imageio-ffmpeg's "
+        "ffmpeg, as phones store video (docs/decisions.md)",
     )
     bitrate_kbps: float | None = Field(
         None, gt=0, description="h264 only: target bitrate (a phone: ~8000 at 720p, ~16000 at "
