@@ -129,6 +129,12 @@ def _format(err: ValidationError, source: str) -> str:
 
 def parse_params(raw: dict, *sections: str, source: str = "params.yaml") -> dict[str, Any]:
     """Validate the named sections of an already-loaded params dict (and no others)."""
+    model = _model_of(raw, sections, source)
+    return {s: getattr(model, s) for s in sections}
+
+
+def _model_of(raw: dict, sections: tuple[str, ...], source: str) -> PipelineParams:
+    """The file's model with only ``sections`` validated (a placeholder for absent videos)."""
     if not isinstance(raw, dict):
         raise ParamsError(f"{source}: top level must be a mapping")
     unknown = sorted(set(raw) - set(SECTIONS))
@@ -144,10 +150,9 @@ def parse_params(raw: dict, *sections: str, source: str = "params.yaml") -> dict
     if "videos" not in sections:
         subset["videos"] = {"_": {"path": "_"}}  # placeholder: videos not requested
     try:
-        model = PipelineParams.model_validate(subset)
+        return PipelineParams.model_validate(subset)
     except ValidationError as err:
         raise ParamsError(_format(err, source)) from None
-    return {s: getattr(model, s) for s in sections}
 
 
 # Inputs a video entry names: each must exist before any stage works on the capture.
@@ -159,7 +164,7 @@ def missing_inputs(videos: dict[str, VideoParams], root: Path) -> list[str]:
     missing = []
     for vid, video in videos.items():
         for name in INPUT_FIELDS:
-            value = getattr(video, name, None)
+            value = getattr(video, name)
             if isinstance(value, str) and not (root / value).exists():
                 missing.append(f"videos.{vid}.{name}: {value}")
     return missing
@@ -174,8 +179,7 @@ def validate_project(raw: dict, source: str = "params.yaml",
     if "videos" not in raw:
         raise ParamsError(f"{source}: no `videos` section: list the capture's videos (id -> "
                           "path), e.g. videos: {upright: {path: data/capture/upright.mp4}}")
-    parse_params(raw, *SECTIONS, source=source)
-    model = PipelineParams.model_validate(raw)
+    model = _model_of(raw, tuple(SECTIONS), source)
     root = Path.cwd() if root is None else Path(root)
     missing = missing_inputs(model.videos, root)
     if missing:
