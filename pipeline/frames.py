@@ -140,7 +140,8 @@ def _missing_where(stats: DecodeStats, source: object) -> str:
     declared = stats.declared_frames
     where = []
     if declared and stats.slots < declared:
-        where.append(f"stops decoding after {stats.last_time_s:.3f} s (frame {stats.slots - 1})")
+        last = stats.slots - 1  # the last frame that decoded
+        where.append(f"stops decoding after {last / stats.fps:.3f} s (frame {last})")
     if stats.gaps_s:
         holes = ", ".join(f"{a:.3f}-{b:.3f} s" for a, b in stats.gaps_s[:3])
         more = ", ..." if len(stats.gaps_s) > 3 else ""

@@ -51,8 +51,8 @@ from pipeline.evaluate import (
 from pipeline.field.views import TrainView
 from pipeline.geometry import (
     camera_centers,
-    decompose_similarity,
     invert_similarity,
+    similarity_scale,
     transform_points,
     umeyama,
 )
@@ -153,7 +153,7 @@ def geometry(cfg: EvalParams, gt: GroundTruth, reg: Registration, views, frames_
         gt_from_out = umeyama(*centres[reg.reference])
         meshes = {k: (transform_points(gt_from_out, v), f) for k, (v, f) in meshes.items()}
         out["fitted_similarity"] = {"gt_from_mesh": gt_from_out.tolist(),
-                                    "m_per_unit": decompose_similarity(gt_from_out)[0]}
+                                    "m_per_unit": similarity_scale(gt_from_out)}
     for name, (v, f) in meshes.items():
         out[name] = surface_metrics(v, f, truth.vertices, truth.triangles, cfg.gt_samples,
                                     cfg.seed, cfg.within_m)  # fmt: skip

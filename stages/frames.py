@@ -15,7 +15,7 @@ from tqdm import tqdm
 from pipeline.errors import InputError
 from pipeline.frames import best_per_interval, check_missing, decide, frame_name
 from pipeline.io.atomic import atomic_dir, write_json
-from pipeline.io.video import DecodeStats, iter_frames, probe_fps
+from pipeline.io.video import DecodeStats, iter_frames
 from pipeline.params import FramesParams, load_params
 from stages._common import run_stage, split_paths, stage_parser
 
@@ -26,7 +26,6 @@ OUTPUTS = ["frames", "metrics"]
 def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video: str) -> None:
     fp: FramesParams = params["frames"]
     source = inputs["video"]
-    source_fps = probe_fps(source)
     stats = DecodeStats()
     # An image folder has no clock: its images are frames at the sampling rate.
     decoded = iter_frames(source, folder_fps=fp.fps or 1.0, stats=stats)
@@ -51,7 +50,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video:
         "schema": "neuralmeshing.frames/1",
         "video": video,
         "source": str(source),
-        "source_fps": source_fps,
+        "source_fps": stats.fps,
         "sample_fps": fp.fps,
         "size_px": [out_w, out_h],
         "scale": first.scale,

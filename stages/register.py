@@ -29,7 +29,7 @@ from pipeline.io.atomic import write_json
 from pipeline.io.field import read_ply
 from pipeline.io.masks import read_masks
 from pipeline.io.stage_inputs import read_frames, read_stage_json
-from pipeline.io.views import read_board_cameras, read_board_frame
+from pipeline.io.views import read_board_cameras
 from pipeline.params import RegisterParams, load_params
 from pipeline.register import PairResult, PartialMesh, VideoSide, ViewSet, register_pair
 from pipeline.register.unscaled import UnscaledResult, register_unscaled, sfm_transform
@@ -41,10 +41,10 @@ INPUTS = ["partial", "masks", "frames", "sfm", "markers", "scale"]
 OUTPUTS = ["register", "metrics"]
 
 
-def load_side(inputs: dict[str, Path], video: str, p: RegisterParams,
-              metric: bool = True) -> VideoSide:  # fmt: skip
+def load_side(inputs: dict[str, Path], video: str, p: RegisterParams, metric: bool = True,
+              board: bool = True) -> VideoSide:  # fmt: skip
     """A video's partial mesh and a few validation views (metric board frame; SfM frame and
-    units where not ``metric``)."""
+    units where not ``metric``; ``board``: its world is a board frame, from scale.json)."""
     verts, faces, colors = read_ply(Path(inputs["partial"]) / f"{video}.ply")
     cams, scaled = read_board_cameras(Path(inputs["sfm"]) / video,
                                       Path(inputs["markers"]) / f"{video}.json")  # fmt: skip
@@ -60,7 +60,6 @@ def load_side(inputs: dict[str, Path], video: str, p: RegisterParams,
                          "mask: registration cannot be validated", video=video)  # fmt: skip
     cams = cams.subset(names)
     intrinsics = [cams.intrinsics_of(i) for i in range(len(names))]
-    board = read_board_frame(Path(inputs["markers"]) / f"{video}.json")
     views = ViewSet.build(intrinsics, cams.cam_from_world, [masks[n] for n in names], p.n_views,
                           p.render_max_side_px, board_frame=board)  # fmt: skip
     photo = feats = None
@@ -166,12 +165,12 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     metric = scales[ref].scaled  # else every video is in its own SfM units (the scale stage)
     if not scales[ref].board_frame:  # metric cameras or none: no table at z = 0 to rest on or cut
         p = p.model_copy(update={"table_contact": False, "table_cut_m": -math.inf})
-    ref_side = load_side(inputs, ref, p, metric)
+    ref_side = load_side(inputs, ref, p, metric, scales[ref].board_frame)
     for vid in order:
         if vid == ref:
             continue
         pairs = [(np.array(q.ref), np.array(q.video)) for q in p.points.get(vid, [])]
-        side = load_side(inputs, vid, p, metric)
+        side = load_side(inputs, vid, p, metric, scales[vid].board_frame)
         if metric:
             result = register_pair(ref_side, side, p, pairs or None)
             videos[vid] = entry(result, combined_rel_sigma(scales[ref], scales[vid]), p)

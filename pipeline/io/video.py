@@ -38,7 +38,6 @@ class DecodeStats:
     declared_frames: int | None = None  # the container's frame count; None when unknown
     decoded_frames: int = 0
     slots: int = 0  # frame slots the decoded stream spans, holes in time included
-    last_time_s: float | None = None  # time of the last frame that decoded
     gaps_s: list[tuple[float, float]] = field(default_factory=list)  # (before, after) a hole
 
     @property
@@ -48,16 +47,6 @@ class DecodeStats:
     @property
     def missing_frames(self) -> int:
         return self.expected_frames - self.decoded_frames
-
-
-def probe_fps(path: Path) -> float | None:
-    """Frame rate a video declares, or None for image folders / unknown."""
-    if path.is_dir():
-        return None
-    cap = cv2.VideoCapture(str(path))
-    fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
-    cap.release()
-    return float(fps) if fps and np.isfinite(fps) and fps > 0 else None
 
 
 def iter_frames(
@@ -118,7 +107,7 @@ def _iter_video(path: Path, stats: DecodeStats) -> Iterator[DecodedFrame]:
                 stats.gaps_s.append((prev_ms / 1000.0, time_ms / 1000.0))
             index, prev_ms = index + step, time_ms
             stats.decoded_frames += 1
-            stats.slots, stats.last_time_s = index + 1, index / fps
+            stats.slots = index + 1
             yield DecodedFrame(index, index / fps, "", image)
     finally:
         cap.release()
@@ -143,5 +132,5 @@ def _iter_folder(path: Path, fps: float, stats: DecodeStats) -> Iterator[Decoded
         image = cv2.imread(str(file), cv2.IMREAD_COLOR)
         if image is None:
             raise InputError(f"cannot read image {file} (corrupt or not an image)")
-        stats.decoded_frames, stats.slots, stats.last_time_s = index + 1, index + 1, index / fps
+        stats.decoded_frames, stats.slots = index + 1, index + 1
         yield DecodedFrame(index, index / fps, file.name, image)

@@ -57,11 +57,11 @@ class VideoSink:
 
     @staticmethod
     def _ffmpeg(path: Path, fps: float, size: tuple[int, int], bitrate_kbps: float | None):
+        ffmpeg_exe()  # first: its error says how to install the package
         import imageio_ffmpeg
 
         if size[0] % 2 or size[1] % 2:
             raise InputError(f"h264 (yuv420p) needs an even frame size, not {size[0]}x{size[1]}")
-        ffmpeg_exe()
         gen = imageio_ffmpeg.write_frames(
             str(path), size, fps=fps, codec="libx264", quality=None, macro_block_size=1,
             bitrate=None if bitrate_kbps is None else f"{int(round(bitrate_kbps))}k",

@@ -27,7 +27,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from pipeline.errors import ReconstructionError
-from pipeline.geometry import camera_centers, invert_similarity, look_at_point, make_transform
+from pipeline.geometry import camera_centers, look_at_point, make_transform
 from pipeline.register.cloud import PartialMesh
 from pipeline.register.pair import PairResult, VideoSide, register_pair
 from pipeline.register.validate import ViewSet
@@ -78,7 +78,7 @@ def scaled_side(side: VideoSide, factor: float) -> VideoSide:
 
 def sfm_transform(nominal_ref_from_video: np.ndarray, n_ref: float, n_video: float) -> np.ndarray:
     """A fit between nominal frames as the similarity between the SfM frames."""
-    return (invert_similarity(make_transform(np.eye(3), np.zeros(3), n_ref))
+    return (make_transform(np.eye(3), np.zeros(3), 1.0 / n_ref)
             @ np.asarray(nominal_ref_from_video, float)
             @ make_transform(np.eye(3), np.zeros(3), n_video))  # fmt: skip
 

@@ -99,7 +99,7 @@ class Renderer:
         table_tex = table_image(table, table_seed)
         centre = np.array([(paper[0] + paper[2]) / 2, (paper[1] + paper[3]) / 2])
         tx0, ty0 = centre - TABLE_SIDE_M / 2
-        table = (tx0, ty0, tx0 + TABLE_SIDE_M, ty0 + TABLE_SIDE_M)
+        self.table = (tx0, ty0, tx0 + TABLE_SIDE_M, ty0 + TABLE_SIDE_M)
         self.atlas = PlaneAtlas.build(
             {TABLE: (table_tex, (tx0, ty0), TABLE_SIDE_M / table_tex.shape[0]),
              BOARD: (board_tex, paper[:2], board_texel)},
@@ -107,7 +107,6 @@ class Renderer:
         )  # fmt: skip
         self.plane_z = {TABLE: TABLE_Z_M, BOARD: 0.0}
         self.paper_corners = np.array([[x, y, 0.0] for x in paper[::2] for y in paper[1::2]])
-        self.table = table
 
         mesh = merge_meshes([object_world, *props])
         self.n_object_tris = len(object_world.triangles)
@@ -137,7 +136,7 @@ class Renderer:
 
         self.scene = o3d.t.geometry.RaycastingScene()
         kinds = {}
-        for rect, z, kind in ((table, TABLE_Z_M, TABLE), (paper, 0.0, BOARD)):
+        for rect, z, kind in ((self.table, TABLE_Z_M, TABLE), (paper, 0.0, BOARD)):
             a, b, c, d = rect
             quad = np.array([[a, b, z], [c, b, z], [c, d, z], [a, d, z]], np.float32)
             kinds[self.scene.add_triangles(quad, np.array([[0, 1, 2], [0, 2, 3]], np.uint32))] = (
