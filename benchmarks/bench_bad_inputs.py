@@ -31,7 +31,8 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from benchmarks.bench_demo import COPY, copy_files, git_env  # noqa: E402
+from benchmarks.bench_demo import git_env  # noqa: E402
+from benchmarks.bench_demo import make_project as demo_project  # noqa: E402
 
 Edit = Callable[[Path, dict], None]
 
@@ -192,9 +193,7 @@ CASES = [
 
 
 def make_project(root: Path) -> Path:
-    copy_files(root, [*COPY, "data/capture"])
-    for cmd in (["git", "init", "-q"], ["git", "add", "-A"], ["git", "commit", "-qm", "copy"]):
-        subprocess.run(cmd, cwd=root, env=git_env(), check=True, capture_output=True)
+    demo_project(root, "default", REPO / "data" / "capture")
     return root
 
 

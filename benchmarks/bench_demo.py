@@ -64,9 +64,10 @@ def make_project(root: Path, variant: str, capture: Path) -> None:
     gt = json.loads((capture / "ground_truth.json").read_text())
     if set(gt["videos"]) != set(params["videos"]):
         # a capture with other video ids: theirs, in the ground truth's order
+        from pipeline.params import VideoParams
+
         # every key the stages' DVC params list, as in params.yaml
-        params["videos"] = {v: {"path": f"data/capture/{d['file']}", "cameras": None,
-                                "cameras_unit_m": None, "mask_box": None, "masks": None}
+        params["videos"] = {v: VideoParams(path=f"data/capture/{d['file']}").model_dump()
                             for v, d in gt["videos"].items()}  # fmt: skip
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     env = git_env()

@@ -181,11 +181,11 @@ def main(
     write_outputs(outputs, result, bounds, cfg_dict=config_dict(cfg), field=field, views=views,
                   scaled=scaled, video=video, key=key,
                   times={"train": train_s, "stage": time.perf_counter() - t0},
-                  extra_info={"board_frame": board_frame})  # fmt: skip
+                  board_frame=board_frame)  # fmt: skip
 
 
 def write_outputs(outputs, result, bounds: ObjectBounds, *, cfg_dict, field: FieldParams,
-                  views, scaled, video, key, times,
+                  views, scaled, video, key, times, board_frame: bool,
                   extra_info: dict | None = None,
                   extra_metrics: dict | None = None) -> None:  # fmt: skip
     rows = result.log
@@ -197,7 +197,7 @@ def write_outputs(outputs, result, bounds: ObjectBounds, *, cfg_dict, field: Fie
         "video": video,
         "unit_from_world": np.asarray(result.unit_from_world).tolist(),
         "units": "m" if scaled else "sfm",
-        "board_frame": scaled,
+        "board_frame": board_frame,
         "preset": field.preset,
         "config": cfg_dict,
         "frames": [v.name for v in views],

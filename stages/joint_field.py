@@ -171,13 +171,13 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
                         "pose_refine_lr: 0 to compare)", v)  # fmt: skip
     write_json(outputs["register"], refined)
     times["stage"] = time.perf_counter() - t0
-    info = {"reference": reg.reference, "views_per_video": counts, "warm_start": warm is not None,
-            "board_frame": board_frame}
+    info = {"reference": reg.reference, "views_per_video": counts, "warm_start": warm is not None}
     refinement = {v: {k: round(r[k], 4) for k in ("rotation_deg", "center_shift_mm")}
                   for v, r in moved.items()}  # fmt: skip
     try:
         write_outputs(outputs, result, bounds, cfg_dict=cfg_dict, field=field, views=views,
-                      scaled=scaled, video="joint", key=key, times=times, extra_info=info,
+                      scaled=scaled, video="joint", key=key, times=times, board_frame=board_frame,
+                      extra_info=info,
                       extra_metrics={"refinement": refinement})  # fmt: skip
     except BaseException:  # no partial output: write_outputs removed its own
         Path(outputs["register"]).unlink(missing_ok=True)

@@ -18,7 +18,7 @@ import torch
 from pipeline.field.config import FieldConfig, resolve_preset
 from pipeline.field.density import DensityField
 from pipeline.field.losses import losses, rgba_sums
-from pipeline.field.progress import PROGRESS_EVERY_S, Progress, run_steps
+from pipeline.field.progress import Progress, run_steps
 from pipeline.field.render import OccupancyGrid, composite, march
 from pipeline.field.train import (
     TrainResult,
@@ -147,7 +147,6 @@ def train_density_field(
     occupancy_init: np.ndarray | None = None,
     device: str = "auto",
     progress: bool = True,
-    progress_every_s: float = PROGRESS_EVERY_S,
 ) -> TrainResult:
     """Train a DensityField on ``views`` (world = metres) normalised by ``unit_from_world``.
 
@@ -162,7 +161,6 @@ def train_density_field(
     unit_from_world = np.asarray(unit_from_world, float)
     with flushed_denormals():
         tr = _DensityTrainer(views, unit_from_world, fc, seed, dev, occupancy_init)
-        run_steps(tr, Progress("density field", fc.steps, enabled=progress,
-                               every_s=progress_every_s))  # fmt: skip
+        run_steps(tr, Progress("density field", fc.steps, enabled=progress))
     tr.model.eval()
     return TrainResult(tr.model, unit_from_world, tr.log, tr.state(), tr.grid)

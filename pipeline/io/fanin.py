@@ -12,7 +12,7 @@ from pipeline.errors import InputError
 from pipeline.field.views import TrainView
 from pipeline.geometry import cam_from_ref
 from pipeline.io.stage_inputs import read_stage_json
-from pipeline.io.views import load_views, read_board_frame
+from pipeline.io.views import board_frame_of, load_views
 
 
 @dataclass
@@ -75,5 +75,5 @@ def load_registered_views(
 def reference_frame(markers_dir: Path, registration: Registration) -> tuple[bool, bool]:
     """(scaled, board_frame) of the output world: the reference video's marker result."""
     path = Path(markers_dir) / f"{registration.reference}.json"
-    scaled = bool(read_stage_json(path, "marker").get("scaled", False))
-    return scaled, read_board_frame(path)
+    marker = read_stage_json(path, "marker")
+    return bool(marker.get("scaled", False)), board_frame_of(marker)

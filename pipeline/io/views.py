@@ -29,10 +29,13 @@ def read_board_cameras(sfm_dir: Path, marker_path: Path) -> tuple[CameraSet, boo
 def read_board_frame(marker_path: Path) -> bool:
     """Whether the marker stage's world is a board frame (z up, table z = 0): a board's,
     not metric cameras' own axes nor an unscaled SfM frame."""
-    marker = read_stage_json(marker_path, "marker")
-    scaled = bool(marker.get("scaled", False))
+    return board_frame_of(read_stage_json(marker_path, "marker"))
+
+
+def board_frame_of(marker: dict) -> bool:
+    """``read_board_frame`` of a marker result already read."""
     # files written before board_frame existed: scaled meant a board
-    return bool(marker.get("board_frame", scaled))
+    return bool(marker.get("board_frame", bool(marker.get("scaled", False))))
 
 
 def load_views(
