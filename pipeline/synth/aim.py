@@ -9,13 +9,13 @@ share of frames with the board in view is approximate.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from pipeline.board import board_center, board_points
 from pipeline.cameras import Intrinsics
 from pipeline.geometry import make_transform, rotation_from_axis_angle
 from pipeline.params import BoardParams
+from pipeline.projection import project
 
 RAMP_FRAC = 0.08  # share of the video over which the turn eases in
 TURNS_DEG = np.arange(0.0, 60.0, 1.0)  # candidate turns, smallest first
@@ -23,23 +23,15 @@ EXTRA_DEG = 3.0  # past the turn that first hides a corner: off the edge, not on
 OBJECT_POINTS = 400  # object vertices checked for staying in view
 
 
-def project(intr: Intrinsics, cam_from_world: np.ndarray, pts: np.ndarray):
-    """(pixels [N, 2], camera z [N]) of world points [N, 3]."""
-    z = pts @ cam_from_world[2, :3] + cam_from_world[2, 3]
-    rvec, _ = cv2.Rodrigues(cam_from_world[:3, :3])
-    uv, _ = cv2.projectPoints(pts, rvec, cam_from_world[:3, 3], intr.K, intr.dist)
-    return uv.reshape(-1, 2), z
-
-
 def inside(intr: Intrinsics, cam_from_world, pts, margin_px: float, min_z_m: float) -> bool:
-    uv, z = project(intr, cam_from_world, pts)
+    uv, z = project(pts, intr, cam_from_world)
     lim = np.array([intr.width - 1, intr.height - 1]) - margin_px
     return bool(np.all(z > min_z_m) and np.all(uv >= margin_px) and np.all(uv <= lim))
 
 
-def board_in_view(intr: Intrinsics, cam_from_world: np.ndarray, board: BoardParams) -> bool:
-    """Every inner corner of the board projects inside the image (occlusion aside)."""
-    return inside(intr, cam_from_world, board_points(board), 0.0, 1e-3)
+def corners_in_view(intr: Intrinsics, cam_from_world: np.ndarray, corners: np.ndarray) -> bool:
+    """Every inner corner of the board [K, 3] projects inside the image (occlusion aside)."""
+    return inside(intr, cam_from_world, corners, 0.0, 1e-3)
 
 
 def _turned(cam_from_world: np.ndarray, axis_cam: np.ndarray, deg: float) -> np.ndarray:
@@ -50,6 +42,7 @@ def _turned(cam_from_world: np.ndarray, axis_cam: np.ndarray, deg: float) -> np.
 def _turn_deg(intr, cfw, board, object_pts, margin_px, weight) -> tuple[np.ndarray, float]:
     """(axis in camera coordinates, turn) for one frame; weight in (0, 1] eases it in."""
     b = cfw[:3, :3] @ board_center(board) + cfw[:3, 3]
+    corners = board_points(board)  # [K, 3], once for every candidate turn
     o = cfw[:3, :3] @ object_pts.mean(0) + cfw[:3, 3]
     axis = np.cross(b / np.linalg.norm(b), o / np.linalg.norm(o))
     if np.linalg.norm(axis) < 1e-9:
@@ -60,7 +53,7 @@ def _turn_deg(intr, cfw, board, object_pts, margin_px, weight) -> tuple[np.ndarr
         if not inside(intr, c, object_pts, margin_px, 0.05):
             break
         limit = deg
-        if need is None and not board_in_view(intr, c, board):
+        if need is None and not corners_in_view(intr, c, corners):
             need = deg
     goal = limit if need is None else need + EXTRA_DEG
     return axis, min(weight * goal, limit)
