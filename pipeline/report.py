@@ -3,10 +3,11 @@
 The textured mesh in a 3D viewer (Google's <model-viewer>, its UMD build vendored from
 npm in pipeline/assets/model-viewer, inlined; the GLB inlined as base64 and handed to it as a
 blob URL), then the numbers a user checks: evaluation metrics, dimensions with their
-sigma, per-video scale and sigma, registration scores, unobserved surface, and the
-mask contact sheets (inlined JPEGs). The page records script errors in
-``window.reportErrors`` and sets ``data-viewer="loaded"`` on <body> once the model is
-shown (or ``"error"``), which the headless-browser test reads.
+sigma, per-video scale and sigma, registration scores, unobserved surface, the surface
+that neither texture nor silhouettes pin (pipeline/texture/support.py: a warning above
+UNSUPPORTED_WARN_FRAC of the area), and the mask contact sheets (inlined JPEGs). The
+page records script errors in ``window.reportErrors`` and sets ``data-viewer="loaded"``
+on <body> once the model is shown (or ``"error"``), which the headless-browser test reads.
 The GLB is z up (board frame); glTF viewers are y up, hence ``orientation`` pitches it.
 """
 
@@ -19,6 +20,8 @@ import re
 from dataclasses import dataclass, field
 
 Z_UP_TO_Y_UP = "0deg -90deg 0deg"  # model-viewer orientation: roll pitch yaw
+# a few percent of the surface is a patch a user would see on the mesh, not stray vertices
+UNSUPPORTED_WARN_FRAC = 0.03
 
 
 @dataclass
@@ -31,6 +34,7 @@ class ReportData:
     scale: dict | None = None  # data/fused/scale.json
     registration: dict | None = None  # data/refined/transforms.json (register + joint field)
     mesh: dict | None = None  # data/metrics/mesh.json (coverage)
+    unsupported: dict | None = None  # data/out/textured/unsupported.json
     contact_sheets: dict[str, bytes] = field(default_factory=dict)  # video -> JPEG
     warnings: list[str] = field(default_factory=list)  # what the stages warned of, by stage
 
@@ -186,6 +190,31 @@ def coverage_section(m: dict) -> str:
             "again if it is large).</p>" + table(["facing", "unobserved % of area"], rows))
 
 
+def _num(x: float) -> str:
+    return f"{x:.1f}" if x >= 0.1 else f"{x:.2g}"
+
+
+def unsupported_text(u: dict, scaled: bool = True) -> str:
+    """One sentence on the surface that neither texture nor silhouettes pin."""
+    area = (f"{_num(1e4 * u['area_m2'])} cm²" if scaled
+            else f"{_fmt(u['area_m2'], 3)} SfM units²")  # fmt: skip
+    text = (f"Unsupported surface: {_num(100 * u['area_frac'])} % of the area ({area}) is "
+            "neither textured nor on any silhouette's rim — its shape there is interpolated; "
+            "see unsupported.ply (red")
+    if u.get("unseen_area_frac"):
+        text += f"; blue: {_num(100 * u['unseen_area_frac'])} % that no frame sees at all"
+    return text + ")."
+
+
+def unsupported_line(u: dict, scaled: bool = True) -> str:
+    """``unsupported_text`` as a paragraph, in the warning style above UNSUPPORTED_WARN_FRAC."""
+    warn = ' class="warn"' if u["area_frac"] > UNSUPPORTED_WARN_FRAC else ""
+    n = u.get("patches") or 0
+    extra = (f" {n} patch{'es' if n > 1 else ''}, the largest "
+             f"{_num(1e4 * u['largest_patch_m2'])} cm²." if scaled and n else "")  # fmt: skip
+    return f'<p id="unsupported-line"{warn}>{html.escape(unsupported_text(u, scaled))}{extra}</p>'
+
+
 def _inline_script(js: str) -> str:
     js = re.sub(r"//# sourceMappingURL=\S+\s*$", "", js)  # no map to fetch offline
     return js.replace("</script", "<\\/script")
@@ -214,6 +243,7 @@ model-viewer { width: 100%; height: 520px; background: #eef0f3; }
 table { border-collapse: collapse; margin: 0.5em 0 1em; }
 td, th { border: 1px solid #ccc; padding: 0.2em 0.6em; text-align: right; }
 th { background: #f3f3f3; } img.sheet { max-width: 100%; }
+p.warn { background: #fff3cd; border-left: 4px solid #d9822b; padding: 0.4em 0.8em; }
 """
 
 
@@ -232,6 +262,12 @@ def build_report(d: ReportData) -> str:
         parts.append(("Registration", registration_section(d.registration)))
     if d.mesh:
         parts.append(("Coverage", coverage_section(d.mesh)))
+    scaled = (d.scale or {}).get("scaled", True)
+    warnings = list(d.warnings)
+    if d.unsupported:
+        parts.append(("Unsupported surface", unsupported_line(d.unsupported, scaled)))
+        if d.unsupported["area_frac"] > UNSUPPORTED_WARN_FRAC:
+            warnings.append(f"texture: {unsupported_text(d.unsupported, scaled)}")
     if d.contact_sheets:
         sheets = "".join(
             f"<h3>{html.escape(v)}</h3><img class='sheet' alt='contact sheet {html.escape(v)}' "
@@ -254,7 +290,7 @@ window.addEventListener('unhandledrejection', (e) => window.reportErrors.push(St
 </head><body data-viewer="pending">
 <h1>{html.escape(d.title)}</h1>
 {scale_line(d.scale, d.registration)}
-{warnings_block(d.warnings)}
+{warnings_block(warnings)}
 {body}
 <script type="application/octet-stream" id="glb-data">{glb}</script>
 <script>{PAGE_JS}</script>

@@ -9,10 +9,12 @@
         --out-report data/out/report.html
 
 The textured GLB in an offline 3D viewer, the evaluation, dimensions, per-video scale
-and sigma, registration scores, unobserved surface and the mask contact sheets
-(pipeline/report.py); under its first line, every warning the stages recorded (a video
-that decoded only in part, an ambiguous registration). Every video of the registration
-must have its contact sheet.
+and sigma, registration scores, unobserved surface, the surface neither texture nor
+silhouettes pin (``unsupported.json`` beside the exports, when the texture stage wrote
+it) and the mask contact sheets (pipeline/report.py); under its first line, every
+warning the stages recorded (a video that decoded only in part, an ambiguous
+registration, much unsupported surface). Every video of the registration must have its
+contact sheet.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ STAGE = "report"
 INPUTS = ["textured", "eval", "dimensions", "scale", "register", "mesh_metrics", "masks",
           "frames_metrics", "viewer"]  # fmt: skip
 OUTPUTS = ["report"]
+SUPPORT_JSON = "unsupported.json"  # in the textured folder (pipeline/io/export.py writes it)
 
 
 def _read_bytes(path: Path, what: str) -> bytes:
@@ -55,6 +58,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     videos = [register["reference"]] + [v for v in register["videos"] if v != register["reference"]]
     sheets = {v: _read_bytes(Path(inputs["masks"]) / v / "contact_sheet.jpg", "contact sheet")
               for v in videos}  # fmt: skip
+    support = Path(inputs["textured"]) / SUPPORT_JSON
     data = ReportData(
         glb=_read_bytes(Path(inputs["textured"]) / "mesh.glb", "textured mesh"),
         viewer_js=_read_bytes(Path(inputs["viewer"]), "3D viewer script").decode("utf-8"),
@@ -63,6 +67,7 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
         scale=read_stage_json(Path(inputs["scale"]), "scale"),
         registration=register,
         mesh=read_stage_json(Path(inputs["mesh_metrics"]), "mesh metrics"),
+        unsupported=read_stage_json(support, "unsupported surface") if support.is_file() else None,
         contact_sheets=sheets,
         warnings=stage_warnings(Path(inputs["frames_metrics"]), register, videos),
     )

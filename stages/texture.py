@@ -14,7 +14,10 @@ frame sees take the field's colour; ``auto`` = frames (the benchmark,
 benchmarks/bench_texture.py, scores it higher: label text stays readable). Cameras
 go to the reference frame by ``geometry.cam_from_ref`` (rigid, also for a similarity).
 The metrics rerender the textured and the vertex-coloured mesh into ``eval_views``
-frames (frames the bake used: a consistency check, not a held-out score).
+frames (frames the bake used: a consistency check, not a held-out score), and give the
+surface that neither texture nor silhouettes pin (``unsupported``,
+pipeline/texture/support.py, on at most SUPPORT_VIEWS frames), also written as
+``unsupported.ply`` / ``.json`` beside the exports for the report.
 """
 
 from __future__ import annotations
@@ -39,11 +42,15 @@ from pipeline.render.mesh_render import MeshRenderer
 from pipeline.texture.atlas import texel_surface, unwrap
 from pipeline.texture.field_color import field_texel_colors
 from pipeline.texture.frames import FramesBakeConfig, bake_frames, even_subset
+from pipeline.texture.support import SurfaceSupport, surface_support
 from stages._common import run_stage, split_paths, stage_parser
 
 STAGE = "texture"
 INPUTS = ["mesh", "field", "frames", "sfm", "markers", "masks", "register"]
 OUTPUTS = ["textured", "metrics"]
+# frames checked for unsupported surface: a bounded cost, and as many as the bake's
+# default so that a curved side lies close to the rim of some frame's silhouette
+SUPPORT_VIEWS = 48
 
 
 def reference_views(inputs: dict[str, Path], max_views: int | None = None) -> list[TrainView]:
@@ -53,6 +60,16 @@ def reference_views(inputs: dict[str, Path], max_views: int | None = None) -> li
     if not views:
         raise InputError(f"{inputs['register']} lists no videos: rerun the register stage")
     return views if max_views is None else even_subset(views, max_views)
+
+
+def views_or_reference(inputs: dict[str, Path], views: list[TrainView]) -> list[TrainView]:
+    """The bake's views, else every registered view (none without a registration)."""
+    if views:
+        return views
+    try:
+        return reference_views(inputs)
+    except InputError:
+        return []
 
 
 def load_model(field_dir: Path, device: str) -> tuple[NeuSField, np.ndarray]:
@@ -104,8 +121,13 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     texture = surface.image(colors)
     metrics = {"method": method, "method_param": cfg.method, "size": cfg.size, "faces": len(faces),
                "charts_texel_fraction": float((~surface.grown).sum()) / cfg.size**2, **extra}
-    metrics["eval"] = evaluate(cfg, inputs, views, verts, faces, vcolors, atlas, texture)
-    paths = write_textured(outputs["textured"], verts, faces, atlas, texture)
+    views = views_or_reference(inputs, views)  # the field method's checks need frames too
+    metrics["eval"] = evaluate(cfg, views, verts, faces, vcolors, atlas, texture)
+    t2 = time.perf_counter()
+    support = support_of(cfg, views, verts, faces)
+    metrics["unsupported"] = None if support is None else support.summary()
+    times["support_s"] = time.perf_counter() - t2
+    paths = write_textured(outputs["textured"], verts, faces, atlas, texture, support)
     times["stage_s"] = time.perf_counter() - t0
     metrics.update({k: round(v, 3) for k, v in times.items()})
     try:
@@ -118,19 +140,16 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     score = "" if not ev else f", rerender PSNR {ev['textured_psnr']:.2f} dB"
     if ev.get("vertex_colors_psnr") is not None:
         score += f" (vertex colours {ev['vertex_colors_psnr']:.2f} dB)"
+    if support is not None:
+        score += f", unsupported {100 * metrics['unsupported']['area_frac']:.1f} % of the area"
     print(f"texture: {method}, {cfg.size}px atlas in {times['stage_s']:.1f} s{score}",
           file=sys.stderr)
 
 
-def evaluate(cfg: TextureParams, inputs, views, verts, faces, vcolors, atlas, texture) -> dict:
+def evaluate(cfg: TextureParams, views, verts, faces, vcolors, atlas, texture) -> dict:
     """Masked rerender PSNR of the textured vs the vertex-coloured mesh on a few frames."""
-    if cfg.eval_views == 0:
+    if cfg.eval_views == 0 or not views:
         return {}
-    if not views:
-        try:
-            views = reference_views(inputs)
-        except InputError:
-            return {}
     ev = [EvalView(v.name, v.image, v.mask, v.intrinsics, v.cam_from_world)
           for v in even_subset(views, cfg.eval_views)]  # fmt: skip
     tex = evaluate_views(MeshRenderer(verts, faces, triangle_uvs=atlas.triangle_uvs(),
@@ -140,6 +159,14 @@ def evaluate(cfg: TextureParams, inputs, views, verts, faces, vcolors, atlas, te
         out["vertex_colors_psnr"] = evaluate_views(MeshRenderer(verts, faces, vcolors),
                                                    ev)["masked"]["psnr"]  # fmt: skip
     return out
+
+
+def support_of(cfg: TextureParams, views, verts, faces) -> SurfaceSupport | None:
+    """Where neither texture nor silhouettes pin the mesh, on at most SUPPORT_VIEWS frames."""
+    if not views:
+        return None
+    return surface_support(verts, faces, even_subset(views, SUPPORT_VIEWS),
+                           visibility_tol_m=cfg.visibility_tol_m)  # fmt: skip
 
 
 def cli(argv: list[str] | None = None) -> int:

@@ -22,6 +22,7 @@ from pipeline.geometry import (
 from pipeline.io.capture import load_object
 from pipeline.params import BoardParams, RegisterParams, SynthParams
 from pipeline.register import PartialMesh, VideoSide, ViewSet, register_pair
+from pipeline.register import spin as spin_module
 from pipeline.register.cloud import preprocess, sample_surface
 from pipeline.register.pair import _prints, _unit_normals
 from pipeline.register.spin import SpinAxis, spin, spin_axes, spin_fits
@@ -165,3 +166,25 @@ def test_spin_fits_undo_a_tilt_an_offset_a_slide_and_a_turn(grey):
     (_, plain, *_), = spin_fits([("start", start)], [g.axis], [], *g.prints, P.spin_step_deg,
                                 g.voxel)  # fmt: skip
     assert surface_err_m(plain, g.truth, g.vid.mesh.vertices) > 0.0025
+
+
+def test_spin_axis_of_a_can_a_little_out_of_round(capture, monkeypatch):
+    """A video's field can bulge a partial mesh on one side (the HOPE soup can's upright
+    one came out a few mm out of round): its axis is still found, so the print picks
+    the turn; at a perfect circle's tolerance it is not; a box still has none."""
+    placed = capture[0]["upright"][0]
+    c = placed.vertices.mean(0)
+    d = placed.vertices[:, :2] - c[:2]
+    r = np.linalg.norm(d, axis=1, keepdims=True)
+    u = d / np.maximum(r, 1e-9)
+    bulge = u * np.clip(u[:, :1], 0, 1) ** 4 * 0.006 * (r > 0.02)  # up to 6 mm towards +x
+    verts = placed.vertices.copy()
+    verts[:, :2] += bulge
+    cloud, voxel = fine_cloud(PartialMesh(verts, placed.faces, placed.colors))
+    axes = spin_axes(cloud, voxel)
+    assert len(axes) == 1 and abs(axes[0].axis[2]) > np.cos(np.radians(2.0))
+    monkeypatch.setattr(spin_module, "ACCEPT_FACTOR", 1.0)
+    assert spin_axes(cloud, voxel) == []
+    monkeypatch.undo()
+    box = dense_colored(make_box(), EDGE_M)
+    assert spin_axes(*fine_cloud(box)) == []

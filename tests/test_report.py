@@ -7,6 +7,8 @@ contact sheet, and the JSON files of the scale, register, mesh and evaluate stag
 
 from __future__ import annotations
 
+import html
+
 import cv2
 import numpy as np
 import pytest
@@ -42,6 +44,9 @@ def report_inputs(tmp_path_factory):
     ins = {"textured": root / "textured", "masks": root / "masks", "viewer": VIEWER}
     ins["textured"].mkdir()
     (ins["textured"] / "mesh.glb").write_bytes(box_glb())
+    write_json(ins["textured"] / "unsupported.json", {  # the texture stage's, beside the GLB
+        "area_frac": 0.05, "area_m2": 4.1e-4, "unseen_area_frac": 0.01, "unseen_area_m2": 8e-5,
+        "vertices": 120, "patches": 2, "largest_patch_m2": 3e-4})  # fmt: skip
     for v in ("upright", "flipped"):
         (ins["masks"] / v).mkdir(parents=True)
         sheet = np.full((60, 200, 3), 80 if v == "upright" else 160, np.uint8)
@@ -91,6 +96,11 @@ def test_report_is_self_contained_and_names_every_section(report_inputs):
     assert '<div id="warnings"><strong>WARNING</strong>' in head
     assert "frames[flipped]: video flipped.mp4 stops decoding after 4.875 s" in head
     assert "register[flipped]: colour correlation low" in head
+    # 5 % of the surface unsupported: a line in its section, and a warning (above 3 %)
+    line = ("Unsupported surface: 5.0 % of the area (4.1 cm²) is neither textured nor on any "
+            "silhouette's rim")  # fmt: skip
+    assert f'<p id="unsupported-line" class="warn">{html.escape(line)}' in page
+    assert f"texture: {html.escape(line)}" in head
     # offline: nothing is fetched from elsewhere (no src/href to a URL)
     assert "src=\"http" not in page and "href=\"http" not in page and "sourceMappingURL" not in page
 
@@ -126,3 +136,15 @@ def test_mesh_line_says_why_a_mesh_is_not_watertight():
     assert "no (closed: True, crossing face pairs: 3)" in line
     assert "not checked" in mesh_summary({"faces": 100, "vertices": 52, "closed": True})
     assert mesh_summary({}) == ""
+
+
+def test_unsupported_line_warns_only_above_a_few_percent():
+    from pipeline.report import unsupported_line
+
+    u = {"area_frac": 0.012, "area_m2": 2e-5, "unseen_area_frac": 0.0, "patches": 1,
+         "largest_patch_m2": 2e-5}  # fmt: skip
+    line = unsupported_line(u)
+    assert 'class="warn"' not in line and "1.2 % of the area (0.2 cm²)" in line
+    assert "no frame sees" not in line and "1 patch, the largest 0.2 cm²" in line
+    assert "SfM units²" in unsupported_line(u, scaled=False)
+    assert 'class="warn"' in unsupported_line({**u, "area_frac": 0.04})

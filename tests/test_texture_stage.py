@@ -56,8 +56,14 @@ def test_texture_stage_writes_textured_exports(fan_in, method):
     texture_stage.main({"texture": cfg}, ins, outs)
     m = read_json(outs["metrics"])
     assert m["method"] == ("frames" if method == "auto" else "field")
-    for name in ("mesh.obj", "mesh.mtl", "mesh.png", "mesh.glb"):
+    for name in ("mesh.obj", "mesh.mtl", "mesh.png", "mesh.glb", "unsupported.ply"):
         assert (outs["textured"] / name).is_file()
+    u = m["unsupported"]  # the report reads the copy beside the exports
+    assert u == read_json(outs["textured"] / "unsupported.json")
+    # the printed faces are textured: only the bottom (10.5 % of the area, on the table, no
+    # frame sees it) is flagged, less its band along the edges, which lie on silhouettes' rims
+    assert u["unseen_area_frac"] == u["area_frac"] and 0.05 < u["area_frac"] < 0.105, u
+    assert u["patches"] == 1
     glb = trimesh.load(outs["textured"] / "mesh.glb", force="mesh", process=False)
     assert np.asarray(glb.visual.material.baseColorTexture).shape[:2] == (256, 256)
     np.testing.assert_allclose(glb.bounds, [dec.vertices_m.min(0), dec.vertices_m.max(0)],

@@ -17,10 +17,12 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks.stages._bench import write_skip
+from benchmarks.stages._bench import shared_data, write_skip
 from benchmarks.stages.locate import resolve_source
 from benchmarks.suite._stage import cli, log
+from benchmarks.suite.real import write_real_capture
 from benchmarks.suite.spec import (
+    RealSpec,
     SuiteParams,
     not_renderable,
     object_spec,
@@ -43,10 +45,23 @@ def render(settings: dict, board_raw: dict, box_size_m, seed: int, out: Path) ->
         write_capture(SynthParams.model_validate(settings), board, out, progress=False)
 
 
+def real_capture(spec: RealSpec, name: str, located: dict, out: Path) -> None:
+    """Real photos: the training and held-out parts (benchmarks/suite/real.py), or a skip."""
+    if not located["available"]:
+        write_skip(out, located["reason"])
+        log(f"capture[{name}]: skipped ({located['reason']})")
+        return
+    info = write_real_capture(spec, shared_data() / spec.path, name, out)
+    log(f"capture[{name}]: {len(info['train'])} views, {len(info['heldout'])} held out")
+
+
 def main(suite: SuiteParams, name: str, inputs: dict[str, Path], outputs: dict[str, Path]) -> None:
     cap = suite.captures[name]
-    settings = synth_settings(suite, name)
     located = read_json(inputs["source"])
+    if cap.real:
+        real_capture(cap.real, name, located, outputs["capture"])
+        return
+    settings = synth_settings(suite, name)
     path, _ = resolve_source(object_spec(suite, name))
     if path is not None:
         settings["object"] = str(path)

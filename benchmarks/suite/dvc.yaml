@@ -40,6 +40,7 @@ stages:
       deps:
         - benchmarks/suite/data/sources/${key}.json
         - benchmarks/suite/capture.py
+        - benchmarks/suite/real.py
         - benchmarks/suite/spec.py
         - benchmarks/suite/_stage.py
         - benchmarks/stages/locate.py
@@ -52,6 +53,7 @@ stages:
         - pipeline/projection.py
         - pipeline/render/texels.py
         - pipeline/io/capture.py
+        - pipeline/io/video.py
         - pipeline/io/mesh.py
         - pipeline/io/video_write.py
       params:
@@ -78,6 +80,7 @@ stages:
       deps:
         - benchmarks/suite/data/${variant}/${key}
         - benchmarks/suite/run.py
+        - benchmarks/suite/real.py
         - benchmarks/suite/score.py
         - benchmarks/suite/spec.py
         - benchmarks/suite/_stage.py

@@ -45,6 +45,7 @@ targets:
   scale_err_rel: 0.003
   scale_board_frac_min: 0.25
   psnr_median_db: 20.0
+  real_psnr_db: 16.8  # real photos, held-out views
 
 # name -> conditions (one line), seed, synth (over base), params (pipeline sections over
 # params.yaml), mesh (under the shared data folder), box_size_m (a box of another shape)
@@ -92,9 +93,20 @@ captures:
   glossy: {conditions: "glossy highlight, hard light", seed: 15, synth: {gloss: 0.6, light: hard}}
   # --- board ---
   board_occluded:
-    conditions: "object on the board's corner, partly hiding it"
+    conditions: "object at the board's edge, hiding part of it from half the orbit"
     seed: 16
+    synth: {object_xy_m: [0.2, 0.05]}
+  board_under_object:
+    conditions: "object on the board's corner: the checkerboard is never whole"
+    seed: 36
     synth: {object_xy_m: [0.15, 0.1]}
+  charuco_under_object:
+    conditions: "object on the corner of a ChArUco board (A4, 7 x 5 squares of 35 mm)"
+    seed: 37
+    synth: {object_xy_m: [0.18, 0.11]}
+    params:
+      marker: {board: {kind: charuco, squares_x: 7, squares_y: 5, square_m: 0.035,
+                       marker_m: 0.026, dictionary: DICT_5X5_250}}
   board_quarter: {conditions: "board in view in a quarter of the frames", seed: 17,
                   synth: {board_visible_frac: 0.25}}
   charuco_a4:
@@ -159,3 +171,22 @@ captures:
     params:
       marker: {board: {kind: charuco, squares_x: 7, squares_y: 5, square_m: 0.035,
                        marker_m: 0.026, dictionary: DICT_5X5_250}}
+  # --- real photos (no ground-truth geometry: held-out masked PSNR only) ---
+  dtu37:
+    conditions: "real: DTU scan 37, 42 photos with their cameras (mm) and masks, no board, every 8th held out"
+    seed: 0
+    real: {path: real/dtu_scan37, images: image_jpg, cameras: cameras_sphere.npz,
+           cameras_unit_m: 0.001, masks: mask, holdout_every: 8}
+    params:
+      frames: {fps: null, blur_min_ratio: 0.0}  # photos, not a video: keep each one
+      mask: {out_of_view_border_frac: 1.0}  # every DTU view crops the object
+      eval: {max_border_frac: 1.0}
+  fox:
+    conditions: "real: 50 phone photos 1080 x 1920 of a wall-mounted fox head, SfM, box masks, no board (unscaled)"
+    seed: 0
+    real: {path: real/fox, images: images, mask_box: {frame: 0001.png, box_px: [100, 107, 667, 927]}}
+    params:
+      frames: {fps: null, blur_min_ratio: 0.0}  # photos, not a video: keep each one
+      marker: {required: false}  # no board: the mesh is in SfM units
+      mask: {method: box, out_of_view_border_frac: 1.0}  # the mount fills the frame edge
+      eval: {max_border_frac: 1.0}

@@ -14,7 +14,10 @@ first ``error:`` line of its output; a capture that could not be rendered, its r
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -22,11 +25,19 @@ from pathlib import Path
 
 import yaml
 
-from benchmarks.bench_demo import make_project, timed_repro
+from benchmarks.bench_demo import COPY, copy_files, git_env, make_project, timed_repro
 from benchmarks.stages._bench import skip_reason
 from benchmarks.suite._stage import cli, log
-from benchmarks.suite.score import first_error, score
-from benchmarks.suite.spec import SuiteParams, empty_record, project_params, synth_settings
+from benchmarks.suite.real import INFO, video_params
+from benchmarks.suite.score import first_error, score, score_real
+from benchmarks.suite.spec import (
+    REPO,
+    RealSpec,
+    SuiteParams,
+    empty_record,
+    project_params,
+    synth_settings,
+)
 from pipeline.io.atomic import write_json
 
 
@@ -36,19 +47,52 @@ def run_capture(suite: SuiteParams, name: str, capture: Path) -> dict:
     with tempfile.TemporaryDirectory(prefix=f"nm_suite_{name}_") as tmp:
         keep = os.environ.get("NM_SUITE_KEEP")  # a folder: keep the copy there (diagnosis)
         root = Path(keep) / name if keep else Path(tmp) / "project"
-        make_project(root, "default", capture)
-        params = yaml.safe_load((root / "params.yaml").read_text())  # its videos: the capture's
-        params = {**project_params(suite, name), "videos": params["videos"]}
-        (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+        real = suite.captures[name].real
+        if real:
+            make_real_project(root, capture, project_params(suite, name), real)
+        else:
+            make_project(root, "default", capture)
+            params = yaml.safe_load((root / "params.yaml").read_text())  # its videos: the capture's
+            params = {**project_params(suite, name), "videos": params["videos"]}
+            (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
         for var in ("DVC_ROOT", "DVC_STAGE"):  # this stage's, not the copy's
             os.environ.pop(var, None)
         stage_s, wall_s, rc, tail = timed_repro(root)
         if rc != 0:
             log("\n".join(tail))
             rec = empty_record(name, conditions, first_error(tail, rc))
+        elif real:
+            rec = score_real(root, capture, name, conditions)
         else:
             rec = score(root, capture, name, conditions)
-    return rec | {"wall_s": round(wall_s, 1), "stage_s": stage_s}
+    rec |= {"wall_s": round(wall_s, 1), "stage_s": stage_s, "code": code_version()}
+    return rec | ({"real": True} if real else {})
+
+
+def make_real_project(root: Path, capture: Path, params: dict, spec: RealSpec) -> None:
+    """A project copy whose one video is the real capture, committed (as make_project)."""
+    copy_files(root, COPY)
+    shutil.copytree(capture, root / "data" / "capture")
+    params = {**params, "videos": video_params(spec, capture)}
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    for cmd in (["git", "init", "-q"], ["git", "add", "-A"], ["git", "commit", "-qm", "copy"]):
+        subprocess.run(cmd, cwd=root, env=git_env(), check=True, capture_output=True)
+
+
+def code_version() -> str | None:
+    """The checkout the capture ran with (``git describe --always --dirty``), or None."""
+    proc = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=REPO, text=True,
+                          capture_output=True)  # fmt: skip
+    return proc.stdout.strip() or None
+
+
+def size_px(suite: SuiteParams, name: str, capture: Path) -> list[int] | None:
+    """The capture's frame size as rendered (a real capture: its photos')."""
+    if suite.captures[name].real:
+        info = capture / INFO
+        return json.loads(info.read_text())["size_px"] if info.is_file() else None
+    settings = synth_settings(suite, name)
+    return [settings["width_px"], settings["height_px"]]
 
 
 def main(suite: SuiteParams, name: str, inputs: dict[str, Path], outputs: dict[str, Path]) -> None:
@@ -58,8 +102,7 @@ def main(suite: SuiteParams, name: str, inputs: dict[str, Path], outputs: dict[s
         rec = empty_record(name, suite.captures[name].conditions, reason) | {"skipped": True}
     else:
         rec = run_capture(suite, name, Path(inputs["capture"]))
-    settings = synth_settings(suite, name)
-    rec |= {"variant": suite.variant, "size_px": [settings["width_px"], settings["height_px"]]}
+    rec |= {"variant": suite.variant, "size_px": size_px(suite, name, Path(inputs["capture"]))}
     write_json(outputs["record"], rec)
     state = "completed" if rec["completed"] else f"not completed: {rec['error']}"
     log(f"run[{name}]: {state} ({time.perf_counter() - t0:.0f} s)")

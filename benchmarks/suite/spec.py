@@ -26,6 +26,26 @@ RECORD_KEYS = ("capture", "conditions", "completed", "error", "chamfer_mm", "com
                "masked_psnr_db", "wall_s")  # fmt: skip
 
 
+class RealSpec(Section):
+    """Real photos under the shared data folder: one video, no ground-truth geometry."""
+
+    path: str = Field(description="folder under the shared data, e.g. real/dtu_scan37")
+    images: str = Field("images", description="image folder inside it")
+    cameras: str | None = Field(None, description="an IDR/NeuS npz inside it (None: SfM)")
+    cameras_unit_m: float | None = Field(None, gt=0, description="metres per camera unit")
+    masks: str | None = Field(None, description="given masks folder inside it")
+    mask_box: dict[str, Any] | None = Field(None, description="videos.<id>.mask_box")
+    holdout_every: int | None = Field(
+        None, ge=2, description="views 0, k, 2k, ... held out and scored (needs cameras)"
+    )
+
+    @model_validator(mode="after")
+    def _heldout_needs_cameras(self) -> RealSpec:
+        if self.holdout_every and not self.cameras:
+            raise ValueError("holdout_every needs cameras (held-out views are scored in them)")
+        return self
+
+
 class CaptureSpec(Section):
     conditions: str = Field(min_length=1, description="one line: what differs from the default")
     seed: int = Field(description="the synth seed (fixed: the same capture on every run)")
@@ -37,6 +57,13 @@ class CaptureSpec(Section):
     box_size_m: tuple[float, float, float] | None = Field(
         None, description="a procedural box of this size (SynthParams has no size knob)"
     )
+    real: RealSpec | None = Field(None, description="real photos instead of a render")
+
+    @model_validator(mode="after")
+    def _real_alone(self) -> CaptureSpec:
+        if self.real and (self.synth or self.mesh or self.box_size_m):
+            raise ValueError("a real capture takes no synth, mesh or box_size_m")
+        return self
 
 
 class VariantSpec(Section):
@@ -60,6 +87,7 @@ class Targets(Section):
     scale_err_rel: float = 0.003
     scale_board_frac_min: float = 0.25
     psnr_median_db: float = 20.0
+    real_psnr_db: float = 16.8  # real photos, held out: the paper's mean on real captures
 
 
 class SuiteParams(Section):
@@ -173,5 +201,7 @@ def project_params(suite: SuiteParams, name: str, base: Path = REPO / "params.ya
 def object_spec(suite: SuiteParams, name: str) -> ObjectSpec:
     """The capture's object as the Table I benchmark names one (its locate stage's input)."""
     cap = suite.captures[name]
+    if cap.real:
+        return ObjectSpec(label=name, source=cap.real.path)
     source = cap.mesh or {**suite.base, **cap.synth}.get("object", "procedural:box")
     return ObjectSpec(label=name, source=source)

@@ -9,6 +9,8 @@ Every capture of the list gets a row, in the list's order; one without a record 
 not run. ``suite.json`` is the list of records; ``suite_summary.json`` the medians and the
 checks against the issue's targets (Targets in spec.py), the figures the table ends with.
 Skipped and not-run captures count in no rate; a failed run counts as not complete.
+Real photos (no ground-truth geometry) count in the completion rate and their own
+held-out PSNR check only; the medians and the other checks are over the rendered ones.
 """
 
 from __future__ import annotations
@@ -59,7 +61,8 @@ def checks(records: list[dict], t: Targets) -> list[dict]:
     """Each target: the measured value (a share or a median), the target, pass or not
     (None: nothing to judge)."""
     tried = [r for r in records if not r.get("skipped")]
-    done = [r for r in tried if r["completed"]]
+    done = [r for r in tried if r["completed"] and not r.get("real")]  # with GT geometry
+    real = [r for r in tried if r["completed"] and r.get("real") and r["masked_psnr_db"]]
     with_board = [r for r in done if (r.get("board_frames_frac") or 0) >= t.scale_board_frac_min]
     rows = [
         ("complete", share([r["completed"] for r in tried]), t.complete_frac, ">="),
@@ -75,6 +78,8 @@ def checks(records: list[dict], t: Targets) -> list[dict]:
                                                     abs(r["scale_err_rel"]) <= t.scale_err_rel
                                                     for r in with_board]), 1.0, ">="),
         ("masked PSNR median (dB)", median(done, "masked_psnr_db"), t.psnr_median_db, ">="),
+        ("real photos: held-out masked PSNR each", share([r["masked_psnr_db"] >= t.real_psnr_db
+                                                          for r in real]), 1.0, ">="),
     ]  # fmt: skip
     return [{"check": name, "value": v, "target": tgt, "op": op,
              "pass": None if v is None else (v >= tgt if op == ">=" else v <= tgt)}
@@ -85,7 +90,8 @@ def summarize(records: list[dict], t: Targets) -> dict:
     tried = [r for r in records if not r.get("skipped")]
     return {"n_captures": len(records), "n_run": len(tried),
             "n_completed": sum(r["completed"] for r in tried),
-            "medians": {k: median(records, k) for k in MEDIANS},
+            "medians": {k: median([r for r in records if not r.get("real")], k)
+                        for k in MEDIANS},
             "checks": checks(records, t)}  # fmt: skip
 
 
@@ -100,6 +106,14 @@ def _extents(rec: dict) -> str:
     return ", ".join(f"{e:+.2f} ± {s:.2f}" for e, s in zip(errs, sig, strict=False))
 
 
+def _psnr(rec: dict) -> str:
+    """Masked PSNR; a real capture's held-out one, or its training frames' marked so."""
+    if rec["masked_psnr_db"] is None and rec.get("train_masked_psnr_db") is not None:
+        return f"{rec['train_masked_psnr_db']:.2f} (training frames)"
+    held = " (held out)" if rec.get("heldout_views") else ""
+    return _num(rec["masked_psnr_db"]) + held
+
+
 def _state(rec: dict) -> str:
     if rec["completed"]:
         return "yes"
@@ -111,15 +125,15 @@ def _state(rec: dict) -> str:
 def markdown(records: list[dict], summ: dict, variant: str) -> str:
     head = ["capture", "conditions", "completed", "Chamfer mm", "complete. 2 mm %",
             "extents err ± σ mm (l, w, h)", "scale err %", "reg err °", "masked PSNR dB",
-            "wall s"]  # fmt: skip
+            "unsupported %", "wall s"]  # fmt: skip
     lines = [f"# Capture suite, variant `{variant}`", "",
              "Regenerate: `cd benchmarks && dvc repro -R suite` (docs/suite.md).", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]  # fmt: skip
     for r in records:
         cells = [r["capture"], r["conditions"], _state(r), _num(r["chamfer_mm"], 3),
                  _num(r["completeness_2mm"], 1, 100), _extents(r), _num(r["scale_err_rel"], 3, 100),
-                 _num(r["registration_err_deg"], 3), _num(r["masked_psnr_db"]),
-                 _num(r["wall_s"], 0)]  # fmt: skip
+                 _num(r["registration_err_deg"], 3), _psnr(r),
+                 _num(r.get("unsupported_area_frac"), 1, 100), _num(r["wall_s"], 0)]  # fmt: skip
         lines.append("| " + " | ".join(c.replace("|", "/") for c in cells) + " |")
     m = summ["medians"]
     lines += ["", f"{summ['n_completed']} of {summ['n_run']} run captures completed "

@@ -6,6 +6,11 @@ binary, texture embedded) is written by trimesh: open3d 0.20 writes no textures
 or UVs to glTF. glTF needs one UV per vertex, so it gets the atlas' split vertices
 (``Atlas.vmapping``); trimesh flips v to glTF's top-left origin on export.
 The material is plain diffuse (metallic 0, roughness 1).
+
+With a ``SurfaceSupport`` (pipeline/texture/support.py) the folder also holds
+``unsupported.ply``, the mesh coloured red where neither texture nor silhouettes pin it
+(blue: seen by no frame either), grey elsewhere, and ``unsupported.json``, its summary
+(the report reads it).
 """
 
 from __future__ import annotations
@@ -16,12 +21,15 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from pipeline.io.atomic import atomic_dir
+from pipeline.io.atomic import atomic_dir, write_json
+from pipeline.io.field import write_ply
 from pipeline.io.mesh import write_obj
 from pipeline.synth.scene import TexturedMesh
 from pipeline.texture.atlas import Atlas
+from pipeline.texture.support import SurfaceSupport
 
 OBJ, MTL, PNG, GLB = "mesh.obj", "mesh.mtl", "mesh.png", "mesh.glb"
+SUPPORT_PLY, SUPPORT_JSON = "unsupported.ply", "unsupported.json"
 
 
 def textured_mesh(vertices: np.ndarray, faces: np.ndarray, atlas: Atlas,
@@ -47,12 +55,26 @@ def glb_bytes(vertices: np.ndarray, atlas: Atlas, texture: np.ndarray) -> bytes:
     return mesh.export(file_type="glb")
 
 
+def write_support(out_dir: Path, vertices: np.ndarray, faces: np.ndarray,
+                  support: SurfaceSupport) -> None:  # fmt: skip
+    """``unsupported.ply`` (flagged vertices coloured) and ``unsupported.json`` (summary)."""
+    write_ply(out_dir / SUPPORT_PLY, vertices, faces, support.vertex_colors(), comments=[
+        "red: neither textured in any frame that sees it nor on any silhouette's rim",
+        "blue: the same, and seen by no frame", "grey: supported"])  # fmt: skip
+    write_json(out_dir / SUPPORT_JSON, support.summary())
+
+
 def write_textured(out_dir: str | Path, vertices: np.ndarray, faces: np.ndarray, atlas: Atlas,
-                   texture: np.ndarray) -> dict[str, Path]:  # fmt: skip
-    """OBJ + MTL + PNG + GLB in ``out_dir``, all or nothing."""
+                   texture: np.ndarray, support: SurfaceSupport | None = None,
+                   ) -> dict[str, Path]:  # fmt: skip
+    """OBJ + MTL + PNG + GLB (+ the unsupported surface's PLY and JSON) in ``out_dir``,
+    all or nothing."""
     out_dir = Path(out_dir)
     glb = glb_bytes(vertices, atlas, texture)
     with atomic_dir(out_dir) as tmp:
         write_obj(textured_mesh(vertices, faces, atlas, texture), tmp / OBJ)
         (tmp / GLB).write_bytes(glb)
-    return {name: out_dir / name for name in (OBJ, MTL, PNG, GLB)}
+        if support is not None:
+            write_support(tmp, vertices, faces, support)
+    names = (OBJ, MTL, PNG, GLB) + (() if support is None else (SUPPORT_PLY, SUPPORT_JSON))
+    return {name: out_dir / name for name in names}

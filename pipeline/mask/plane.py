@@ -6,7 +6,9 @@ For a pixel of view i, the ray meets the plane at X; view j's colour at X (cv2.r
 is compared with view i's. The minimum over a few neighbours on both sides of i
 (wide enough for parallax, close enough to see the same table) is small on the table,
 also next to the object where one side hides it. Only textured pixels can tell:
-textureless ones stay undecided (neither table nor object).
+textureless ones stay undecided (neither table nor object). Texture and differences are
+judged relative to the crop's typical brightness where a pixel is darker (shade_gain): a
+cast shadow dims the table's texture with the light but is still the table.
 
 GrabCut's sure background (``table(sure=True)``) must never be the object, so there
 the match through the table plane must also be *discriminative*: the same neighbours
@@ -33,6 +35,8 @@ WINDOW_PX = 5
 OFF_TABLE_FACTOR = 3.0
 DISCRIM_HEIGHT_M = 0.01  # the second plane of the discriminative test ...
 DISCRIM_RATIO = 1.5  # ... must differ this many times more than the table plane
+SHADE_WINDOW_PX = 15  # the brightness a pixel's texture is judged against: wider than WINDOW_PX
+SHADE_GAIN_MAX = 4.0  # a shadow down to a quarter of the light: darker is noise, not texture
 
 
 def neighbours(views: list[View], centre: np.ndarray) -> list[list[int]]:
@@ -150,6 +154,17 @@ def texture(view: View, box: tuple[slice, slice]) -> np.ndarray:
     return np.sqrt(np.maximum(sq - mean * mean, 0))
 
 
+def shade_gain(view: View, box: tuple[slice, slice]) -> np.ndarray:
+    """float [h, w] >= 1: how much darker than the crop's typical brightness each pixel's
+    neighbourhood is. A cast shadow scales the table's texture and its warped differences
+    down with the light; multiplied by this gain, both are judged as if lit, so a shadow
+    is still table. Capped: in the dark, noise is all that is left to amplify."""
+    grey = cv2.cvtColor(view.image[box], cv2.COLOR_BGR2GRAY).astype(np.float32)
+    mean = cv2.blur(grey, (SHADE_WINDOW_PX, SHADE_WINDOW_PX))
+    typical = float(np.median(mean))
+    return np.clip(typical / np.maximum(mean, 1.0), 1.0, SHADE_GAIN_MAX)
+
+
 def _contains(outer: tuple[slice, slice], inner: tuple[slice, slice]) -> bool:
     return all(o.start <= i.start and i.stop <= o.stop for o, i in zip(outer, inner, strict=True))
 
@@ -198,7 +213,8 @@ class TableCue:
             others = [self.views[j] for j in self.neighbours[i]]
             if others:
                 up = plane_points(view, crop, DISCRIM_HEIGHT_M)
-                m["above"][crop] = plane_difference(view, others, crop, self._smooth, up)
+                m["above"][crop] = m["gain"] * plane_difference(view, others, crop,
+                                                                 self._smooth, up)  # fmt: skip
         return m["above"]
 
     def _crop(self, i: int, box: tuple[slice, slice]) -> dict:
@@ -211,10 +227,11 @@ class TableCue:
         diff = np.full(view.shape, np.inf, np.float32)
         tex = np.zeros(view.shape, np.float32)
         others = [self.views[j] for j in self.neighbours[i]]
+        gain = shade_gain(view, box)
         if others:
-            diff[box] = plane_difference(view, others, box, self._smooth)
-            tex[box] = texture(view, box)
-        self._maps[i] = {"box": box, "diff": diff, "tex": tex, "above": None}
+            diff[box] = gain * plane_difference(view, others, box, self._smooth)
+            tex[box] = gain * texture(view, box)
+        self._maps[i] = {"box": box, "diff": diff, "tex": tex, "above": None, "gain": gain}
         return self._maps[i]
 
     def table(self, i: int, box: tuple[slice, slice], keep_out: np.ndarray | None = None,

@@ -30,6 +30,7 @@ from pipeline.register.validate import LUMA, Silhouettes, ViewSet, high_pass, se
 
 SPIN_TEST_DEG = (20.0, 50.0, 90.0, 135.0)  # a box maps onto itself at 90/180 only
 MAX_TEST_POINTS = 4000
+ACCEPT_FACTOR = 2.0  # a partial mesh is a few voxels out of round: its axis is still found
 CANDIDATE_FACTOR = 3.0  # an axis this close to a symmetry one is refined, then tested
 MIN_PRINT_POINTS = 50
 SLIDE_M = 0.005  # the slide along the axis searched with the turn (see spin)
@@ -78,7 +79,7 @@ def spin_axes(cloud: o3d.geometry.PointCloud, voxel_m: float, seed: int = 0) -> 
         if residual(cand) > CANDIDATE_FACTOR * voxel_m:
             continue
         cand = _refine_axis(cand, cloud, voxel_m)
-        if cand is not None and residual(cand) <= voxel_m:
+        if cand is not None and residual(cand) <= ACCEPT_FACTOR * voxel_m:
             out.append(cand)
     return out
 

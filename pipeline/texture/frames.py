@@ -78,7 +78,7 @@ def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
     return -r.T @ t
 
 
-class _Visibility:
+class Visibility:
     """Ray casting against the mesh: is a point the first hit of the camera's ray to it?"""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
@@ -96,7 +96,7 @@ class _Visibility:
 
 
 def view_samples(
-    surface: TexelSurface, view: TrainView, vis: _Visibility, cfg: FramesBakeConfig,
+    surface: TexelSurface, view: TrainView, vis: Visibility, cfg: FramesBakeConfig,
     mask: np.ndarray | None, outward: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(texel indices [M], colours [M, 3], weights-before-sharpness [M]) this view sees."""
@@ -132,7 +132,7 @@ def bake_frames(
     cfg: FramesBakeConfig = FramesBakeConfig(),
     progress: bool = True,
 ) -> FramesBake:
-    vis = _Visibility(vertices, faces)
+    vis = Visibility(vertices, faces)
     # outward normals: face normals of a CCW mesh; flip them for an inward-wound one
     outward = 1.0 if signed_volume(vertices, faces) >= 0 else -1.0
     sharp = np.array([frame_sharpness(v.image, v.mask) for v in views])
@@ -160,7 +160,7 @@ def combine_videos(parts: list[FramesBake]) -> FramesBake:
 
 
 def _best_views(
-    surface: TexelSurface, views: list[tuple[TrainView, float]], vis: _Visibility,
+    surface: TexelSurface, views: list[tuple[TrainView, float]], vis: Visibility,
     cfg: FramesBakeConfig, outward: float, bar,
 ) -> FramesBake:  # fmt: skip
     """The ``blend_views`` heaviest views of each texel among (view, sharpness), blended."""
