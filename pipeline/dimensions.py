@@ -8,23 +8,71 @@ import numpy as np
 import open3d as o3d
 
 from pipeline.cameras import Intrinsics
-from pipeline.geometry import triangle_areas
+from pipeline.geometry import signed_volume, triangle_areas
 
 DIRECTIONS = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0),
               "top (+z)": (0, 0, 1), "bottom (-z)": (0, 0, -1)}  # fmt: skip
 
 
-def upright_box(vertices_m: np.ndarray) -> dict:
+# A side of the object is the surface that faces along the axis (normal within this angle)
+# near the farthest such point: a reconstruction's flared edges and bumps stand out of a
+# face by up to a pixel, and a plain maximum (calipers on the mesh) measures them instead.
+SIDE_NORMAL_DEG = 5.0
+SIDE_BAND_FRAC = 0.04  # "near": within this share of the extent (a face's waviness)
+
+
+def outward_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals [V, 3], pointing out of the closed mesh."""
+    v, f = np.asarray(vertices, float), np.asarray(faces, np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # [F, 3], 2 x area
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return n if signed_volume(v, f) >= 0 else -n
+
+
+def side_extents(points: np.ndarray, normals: np.ndarray | None) -> np.ndarray:
+    """Extent [3] along each axis of ``points`` [V, 3] (in the box's frame): from side to
+    side, each side the median coordinate of the points facing that way within
+    SIDE_BAND_FRAC of the extent of the farthest of them (module comment); the plain
+    span without normals, or where no point faces a side."""
+    p = np.asarray(points, float)
+    span = np.ptp(p, axis=0)
+    if normals is None:
+        return span
+    cos = np.cos(np.radians(SIDE_NORMAL_DEG))
+    out = np.empty(3)
+    for ax in range(3):
+        x, n = p[:, ax], np.asarray(normals, float)[:, ax]
+        ends = []
+        for sign in (1.0, -1.0):
+            facing = sign * x[sign * n > cos]
+            if facing.size == 0:
+                ends.append(sign * (x.max() if sign > 0 else x.min()))
+                continue
+            near = facing[facing >= facing.max() - SIDE_BAND_FRAC * span[ax]]
+            ends.append(float(np.median(near)))
+        out[ax] = ends[0] + ends[1]  # hi - lo, each end stored with its sign
+    return out
+
+
+def upright_box(vertices_m: np.ndarray, faces: np.ndarray | None = None) -> dict:
     """The upright box of vertices [V, 3] (board frame, z up), in metres: z from the table
-    up, x/y the smallest rectangle around the footprint (cv2.minAreaRect; length >=
-    width). Cheap: the minimal oriented box of a dense mesh takes seconds (8 s for a
-    can's 100k vertices), so evaluation compares upright boxes only."""
+    up, x/y along the smallest rectangle around the footprint (cv2.minAreaRect; length >=
+    width). With the mesh's ``faces``, the extents run between its sides (side_extents),
+    else between its extreme vertices (an exact mesh: the truth). Cheap: the minimal
+    oriented box of a dense mesh takes seconds, so evaluation compares upright boxes only."""
     v = np.asarray(vertices_m, float)
     # in mm: OpenCV's rectangle fit rounds tiny coordinates
     (cx, cy), (a, b), yaw = cv2.minAreaRect((v[:, :2] * 1e3).astype(np.float32))
-    return {"length": max(a, b) / 1e3, "width": min(a, b) / 1e3,
-            "height": float(v[:, 2].max() - v[:, 2].min()),
-            "yaw_deg": float(yaw if a >= b else yaw + 90.0), "center": (cx / 1e3, cy / 1e3)}
+    yaw = float(yaw if a >= b else yaw + 90.0)
+    c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+    box_from_world = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    normals = None if faces is None else outward_normals(v, faces) @ box_from_world.T
+    length, width, height = side_extents(v @ box_from_world.T, normals)
+    return {"length": float(length), "width": float(width), "height": float(height),
+            "yaw_deg": yaw, "center": (cx / 1e3, cy / 1e3)}  # fmt: skip
 
 
 def pixel_at_object_m(
@@ -40,15 +88,15 @@ def pixel_at_object_m(
 
 def object_dimensions(
     vertices_m: np.ndarray, rel_sigma: float, voxel_m: float = 0.0, pixel_m: float = 0.0,
-    scaled: bool = True, board_frame: bool = True,
+    scaled: bool = True, board_frame: bool = True, faces: np.ndarray | None = None,
 ) -> dict:
     """Extents in mm of vertices [V, 3] (reference board frame, z up), two boxes:
-    ``upright`` (``upright_box``) and ``oriented``: open3d's minimal oriented box.
+    ``upright`` (``upright_box``) and ``oriented``: open3d's minimal oriented box; with
+    the mesh's ``faces`` both measured between its sides (``side_extents``).
     sigma_mm, in quadrature: the scale's relative sigma times the extent, half a
     marching-cubes voxel (the surface's quantisation), and a pixel at the object for each
     of the extent's two sides (``pixel_m``, ``pixel_at_object_m``): the silhouettes place
-    a side to about a pixel. Without that term the demo box read 71.43 +- 0.23 mm for
-    its 70 mm (docs/benchmarks.md, "The size's sigma").
+    a side to about a pixel.
     Unscaled (``scaled`` false): the vertices are in SfM units and so are the extents
     (keys ``extents_sfm``, ``sigma_sfm``). Not in a board frame (metric cameras' axes, an
     SfM frame): z is not up, so only the oriented box."""
@@ -57,7 +105,9 @@ def object_dimensions(
     obb = o3d.geometry.OrientedBoundingBox.create_from_points_minimal(
         o3d.utility.Vector3dVector(v)
     )
-    oriented = np.sort(np.asarray(obb.extent))[::-1]
+    obb_from_world = np.asarray(obb.R).T
+    normals = None if faces is None else outward_normals(v, faces) @ obb_from_world.T
+    oriented = np.sort(side_extents(v @ obb_from_world.T, normals))[::-1]
 
     def mm(extents) -> dict:
         e = np.asarray(extents, float)
@@ -68,7 +118,7 @@ def object_dimensions(
     out = {"units": "mm" if scaled else "sfm units", "scaled": bool(scaled),
            "board_frame": bool(board_frame)}  # fmt: skip
     if board_frame:
-        box = upright_box(v)
+        box = upright_box(v, faces)
         (cx, cy), length, width, height = box["center"], box["length"], box["width"], box["height"]
         out["upright"] = {**mm([length, width, height]), "axes": ["length", "width", "height"],
                           "yaw_deg": round(box["yaw_deg"], 3),

@@ -204,14 +204,16 @@ def surface_metrics(
     }
 
 
-def _upright_mm(vertices: np.ndarray) -> np.ndarray:
-    box = upright_box(vertices)
+def _upright_mm(vertices: np.ndarray, faces: np.ndarray | None = None) -> np.ndarray:
+    box = upright_box(vertices, faces)
     return np.array([box["length"], box["width"], box["height"]]) * 1e3  # [3]
 
 
-def extents_error(rec_vertices: np.ndarray, gt_vertices: np.ndarray) -> dict:
-    """Upright-box extents (length, width, height) of the mesh vs the truth."""
-    rec, gt = _upright_mm(rec_vertices), _upright_mm(gt_vertices)
+def extents_error(rec_vertices: np.ndarray, gt_vertices: np.ndarray,
+                  rec_faces: np.ndarray | None = None) -> dict:  # fmt: skip
+    """Upright-box extents (length, width, height) of the mesh (between its sides, as
+    dimensions.json measures them, with ``rec_faces``) vs the truth's (exact: its span)."""
+    rec, gt = _upright_mm(rec_vertices, rec_faces), _upright_mm(gt_vertices)
     rel = (rec - gt) / gt
     return {"axes": ["length", "width", "height"], "extents_mm": rec.tolist(),
             "gt_extents_mm": gt.tolist(), "error_mm": (rec - gt).tolist(),

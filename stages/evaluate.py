@@ -157,7 +157,8 @@ def geometry(cfg: EvalParams, gt: GroundTruth, reg: Registration, views, frames_
     for name, (v, f) in meshes.items():
         out[name] = surface_metrics(v, f, truth.vertices, truth.triangles, cfg.gt_samples,
                                     cfg.seed, cfg.within_m)  # fmt: skip
-    out["extents"] = extents_error(meshes["vertex_colors"][0], truth.vertices)
+    rec_v, rec_f = meshes["vertex_colors"]
+    out["extents"] = extents_error(rec_v, truth.vertices, rec_f)
     truth_out = transform_points(invert_similarity(gt_from_out), truth.vertices)  # cameras' frame
     out["outlines_px"] = outline_offsets(evaluated, MeshRenderer(truth_out, truth.triangles))
     if centres:

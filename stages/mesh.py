@@ -86,7 +86,8 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
     pixel_m = pixel_at_object_m(mesh.vertices_m.mean(0), intrinsics, cfw)
     scaled, board_frame = bool(scale.get("scaled", True)), bool(scale.get("board_frame", True))
     dims = object_dimensions(mesh.vertices_m, float(scale["fused_rel_sigma"]), mesh.voxel_m,
-                             pixel_m, scaled=scaled, board_frame=board_frame)  # fmt: skip
+                             pixel_m, scaled=scaled, board_frame=board_frame,
+                             faces=mesh.faces)  # fmt: skip
     dims["scale_source"] = scale.get("scale_source", "board")
     box = dims.get("upright") or dims["oriented"]  # no board frame: no upright box
     suffix = "mm" if scaled else "sfm"

@@ -98,6 +98,19 @@ def test_summary_medians_and_pass_rates_are_the_known_ones():
     assert got["extent axes within 2 sigma"] == (pytest.approx(6 / 9), False)
     assert got["scale error each (board in view)"] == (1.0, True)  # b: board in 10 % only
     assert got["masked PSNR median (dB)"] == (22.0, True)
+    assert got["extent sigma <= 1 % of the extent"][0] is None  # no record has GT extents
+
+
+def test_sigma_check_and_real_photos_stand_apart():
+    box = record("box", 0.2, 0.99, 22.0) | {"gt_extents_mm": [70.0, 50.0, 110.0]}
+    real = spec.empty_record("dtu", "real", None) | {"completed": True, "real": True,
+                                                   "masked_psnr_db": 15.0}  # fmt: skip
+    got = {c["check"]: (c["value"], c["pass"]) for c in summary.checks([box, real], T)}
+    # sigma 1 mm: within 1 % of the 110 mm height only
+    assert got["extent sigma <= 1 % of the extent"] == (pytest.approx(1 / 3), False)
+    assert got["real photos: held-out masked PSNR each"] == (0.0, False)  # 15 < 16.8 dB
+    assert got["chamfer each <= bound"] == (1.0, True)  # the real row has no Chamfer to judge
+    assert summary.summarize([box, real], T)["medians"]["masked_psnr_db"] == 22.0
 
 
 def test_table_has_a_row_per_capture_with_reasons(tmp_path):

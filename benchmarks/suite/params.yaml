@@ -42,6 +42,7 @@ targets:
   completeness_median: 0.97
   extent_sigmas: 2.0
   extent_axes_frac: 0.95
+  sigma_extent_frac: 0.01
   scale_err_rel: 0.003
   scale_board_frac_min: 0.25
   psnr_median_db: 20.0

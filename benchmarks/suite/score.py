@@ -77,6 +77,7 @@ def score(root: Path, capture: Path, name: str, conditions: str) -> dict:
         "registration_err_deg": _registration_deg(root, capture),
         "masked_psnr_db": s["psnr_masked"].get("textured"),
         "gt_diagonal_mm": round(float(np.linalg.norm(gt_mm)), 3),
+        "gt_extents_mm": [round(float(x), 3) for x in gt_mm],
         "board_frames_frac": board_frames_frac(root),
         "unsupported_area_frac": (
             _read(root, "data/metrics/texture.json").get("unsupported") or {}

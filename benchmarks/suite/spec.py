@@ -84,6 +84,7 @@ class Targets(Section):
     completeness_median: float = 0.97
     extent_sigmas: float = 2.0
     extent_axes_frac: float = 0.95
+    sigma_extent_frac: float = 0.01  # a box-like object at 640 x 480: sigma <= 1 % of the extent
     scale_err_rel: float = 0.003
     scale_board_frac_min: float = 0.25
     psnr_median_db: float = 20.0

@@ -57,6 +57,12 @@ def _axes_within(rec: dict, t: Targets) -> list[bool]:
             if e is not None and s is not None]  # fmt: skip
 
 
+def _sigma_axes(rec: dict) -> list[tuple[float, float]]:
+    """(true extent, reported sigma) per axis, where the record has both."""
+    ext, sig = rec.get("gt_extents_mm") or [], rec.get("extent_sigma_mm") or []
+    return [(e, s) for e, s in zip(ext, sig, strict=False) if e is not None and s is not None]
+
+
 def checks(records: list[dict], t: Targets) -> list[dict]:
     """Each target: the measured value (a share or a median), the target, pass or not
     (None: nothing to judge)."""
@@ -74,6 +80,8 @@ def checks(records: list[dict], t: Targets) -> list[dict]:
                                      for r in done]), 1.0, ">="),
         ("extent axes within 2 sigma", share([a for r in done for a in _axes_within(r, t)]),
          t.extent_axes_frac, ">="),
+        ("extent sigma <= 1 % of the extent", share([s <= t.sigma_extent_frac * e for r in done
+                                                     for e, s in _sigma_axes(r)]), 1.0, ">="),
         ("scale error each (board in view)", share([r["scale_err_rel"] is not None and
                                                     abs(r["scale_err_rel"]) <= t.scale_err_rel
                                                     for r in with_board]), 1.0, ">="),
