@@ -44,6 +44,7 @@ from pipeline.io.atomic import write_json
 def run_capture(suite: SuiteParams, name: str, capture: Path) -> dict:
     """The capture's record: the project copy's `dvc repro`, timed, and its score."""
     conditions = suite.captures[name].conditions
+    code = code_version()  # the checkout the copy below is made of
     with tempfile.TemporaryDirectory(prefix=f"nm_suite_{name}_") as tmp:
         keep = os.environ.get("NM_SUITE_KEEP")  # a folder: keep the copy there (diagnosis)
         root = Path(keep) / name if keep else Path(tmp) / "project"
@@ -65,7 +66,7 @@ def run_capture(suite: SuiteParams, name: str, capture: Path) -> dict:
             rec = score_real(root, capture, name, conditions)
         else:
             rec = score(root, capture, name, conditions)
-    rec |= {"wall_s": round(wall_s, 1), "stage_s": stage_s, "code": code_version()}
+    rec |= {"wall_s": round(wall_s, 1), "stage_s": stage_s, "code": code}
     return rec | ({"real": True} if real else {})
 
 
