@@ -383,6 +383,7 @@ stages:
       - data/masks
       - data/refined/transforms.json
       - stages/texture.py
+      - pipeline/dimensions.py
       - pipeline/texture
       - pipeline/mesh
       - pipeline/cameras.py

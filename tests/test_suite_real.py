@@ -88,7 +88,7 @@ def test_heldout_score_is_high_for_the_true_mesh_and_drops_when_it_moves(tmp_pat
     box, _ = _fake_real(tmp_path / "src")
     cap = tmp_path / "cap"
     write_real_capture(SPEC, tmp_path / "src", "real", cap)
-    views = heldout_views(cap, (W0 // 2, H0 // 2))
+    views = heldout_views(cap, (W0 // 2, H0 // 2), 0.001)
     assert [v.image.shape for v in views] == [(H0 // 2, W0 // 2, 3)] * 3
     assert views[0].intrinsics.fx == pytest.approx(K.fx / 2)
     assert np.abs(views[1].cam_from_world[:3, 3]).max() < 1.0  # metres, not mm

@@ -85,14 +85,12 @@ def score(root: Path, capture: Path, name: str, conditions: str) -> dict:
     }
 
 
-def heldout_views(capture: Path, frame_size: tuple[int, int]) -> list[EvalView]:
+def heldout_views(capture: Path, frame_size: tuple[int, int], unit_m: float) -> list[EvalView]:
     """The held-out photos at the frames' size, cameras in metres (the mesh's frame)."""
-    info = read_json(capture / INFO)
     files = images_in(capture / "heldout" / "images")
     h0, w0 = cv2.imread(str(files[0])).shape[:2]
     cams = read_cameras_npz(capture / "heldout" / "cameras.npz", (w0, h0))
     w, h = frame_size
-    unit_m = info["cameras_unit_m"] or 1.0
     views = []
     for i, f in enumerate(files):
         bgr = cv2.resize(cv2.imread(str(f)), (w, h), interpolation=cv2.INTER_AREA)
@@ -119,7 +117,8 @@ def score_real(root: Path, capture: Path, name: str, conditions: str) -> dict:
     frame = next((root / "data" / "frames" / info["video"] / "images").iterdir())
     h, w = cv2.imread(str(frame)).shape[:2]
     renderer = MeshRenderer.from_textured(read_obj(root / "data" / "out" / "textured" / "mesh.obj"))
-    scores = [score_frame(renderer, v) for v in heldout_views(capture, (w, h))]
+    views = heldout_views(capture, (w, h), info["cameras_unit_m"] or 1.0)
+    scores = [score_frame(renderer, v) for v in views]
     s = summarize_scores(scores)
     return rec | {"masked_psnr_db": round(s["masked"]["psnr"], 3),
                   "heldout_views": len(scores),

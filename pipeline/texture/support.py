@@ -39,9 +39,9 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from pipeline.field.density import mesh_normals
+from pipeline.dimensions import outward_normals
 from pipeline.field.views import TrainView
-from pipeline.geometry import signed_volume, triangle_areas
+from pipeline.geometry import triangle_areas
 from pipeline.projection import in_image, project
 from pipeline.render.texels import lookup
 from pipeline.texture.frames import Visibility, camera_center
@@ -52,7 +52,7 @@ RIM_TOL_PX = 2.0
 # grey levels (standard deviation, 0-255): above the level or two of noise of 8-bit video,
 # so that noise alone never counts as texture
 MIN_CONTRAST = 4.0
-# the size of the patches that photo-consistency compares (NCC windows are 5-11 px)
+# the size of the patches that photo-consistency compares
 CONTRAST_WINDOW_PX = 7
 
 COLOR_SUPPORTED = (0.7, 0.7, 0.7)  # grey
@@ -186,8 +186,7 @@ def surface_support(
 ) -> SurfaceSupport:
     """Per-vertex rim distance, contrast and the unsupported flag over ``views``."""
     v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
-    outward = 1.0 if signed_volume(v, f) >= 0 else -1.0
-    normals = outward * mesh_normals(v, f)
+    normals = outward_normals(v, f)
     vis = Visibility(v, f)
     rim_px = np.full(len(v), np.inf)
     contrast = np.zeros(len(v))
