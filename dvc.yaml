@@ -176,6 +176,7 @@ stages:
         - stages/mask.py
         - pipeline/carve.py
         - pipeline/mask
+        - pipeline/board.py
         - pipeline/hull.py
         - pipeline/projection.py
         - pipeline/io/masks.py

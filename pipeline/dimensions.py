@@ -6,6 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import open3d as o3d
+from scipy.spatial import ConvexHull, QhullError
 
 from pipeline.cameras import Intrinsics
 from pipeline.geometry import signed_volume, triangle_areas
@@ -19,6 +20,10 @@ DIRECTIONS = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 
 # face by up to a pixel, and a plain maximum (calipers on the mesh) measures them instead.
 SIDE_NORMAL_DEG = 5.0
 SIDE_BAND_FRAC = 0.04  # "near": within this share of the extent (a face's waviness)
+# A side measured from a face (the median of many vertices) sits within a fraction of a
+# pixel; the extreme vertex (calipers, no faces) within a pixel.
+SIDE_PX = 0.25
+OBB_POINTS = 500  # the oriented box only turns the axes: sides are measured on every vertex
 
 
 def outward_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -75,6 +80,21 @@ def upright_box(vertices_m: np.ndarray, faces: np.ndarray | None = None) -> dict
             "yaw_deg": yaw, "center": (cx / 1e3, cy / 1e3)}  # fmt: skip
 
 
+def minimal_box(points: np.ndarray) -> o3d.geometry.OrientedBoundingBox:
+    """open3d's minimal oriented box of points [N, 3], fitted to at most OBB_POINTS of
+    their convex hull's vertices, farthest-point sampled so that the extremes stay (the
+    box of a set is its hull's; open3d runs out of memory on a dense mesh's hull)."""
+    p = np.asarray(points, float)
+    try:
+        p = p[ConvexHull(p).vertices]
+    except QhullError:  # flat or degenerate: all the points
+        pass
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    if len(p) > OBB_POINTS:
+        cloud = cloud.farthest_point_down_sample(OBB_POINTS)
+    return o3d.geometry.OrientedBoundingBox.create_from_points_minimal(cloud.points)
+
+
 def pixel_at_object_m(
     center_m: np.ndarray, intrinsics: list[Intrinsics], cam_from_world: np.ndarray
 ) -> float:
@@ -94,24 +114,23 @@ def object_dimensions(
     ``upright`` (``upright_box``) and ``oriented``: open3d's minimal oriented box; with
     the mesh's ``faces`` both measured between its sides (``side_extents``).
     sigma_mm, in quadrature: the scale's relative sigma times the extent, half a
-    marching-cubes voxel (the surface's quantisation), and a pixel at the object for each
-    of the extent's two sides (``pixel_m``, ``pixel_at_object_m``): the silhouettes place
-    a side to about a pixel.
+    marching-cubes voxel (the surface's quantisation), and for each of the extent's two
+    sides a share of a pixel at the object (``pixel_m``, ``pixel_at_object_m``): SIDE_PX
+    between faces, a whole pixel between extreme vertices (no ``faces``).
     Unscaled (``scaled`` false): the vertices are in SfM units and so are the extents
     (keys ``extents_sfm``, ``sigma_sfm``). Not in a board frame (metric cameras' axes, an
     SfM frame): z is not up, so only the oriented box."""
     v = np.asarray(vertices_m, float)
     factor, suffix = (1e3, "mm") if scaled else (1.0, "sfm")
-    obb = o3d.geometry.OrientedBoundingBox.create_from_points_minimal(
-        o3d.utility.Vector3dVector(v)
-    )
+    obb = minimal_box(v)
     obb_from_world = np.asarray(obb.R).T
     normals = None if faces is None else outward_normals(v, faces) @ obb_from_world.T
     oriented = np.sort(side_extents(v @ obb_from_world.T, normals))[::-1]
+    side_m = pixel_m * (SIDE_PX if faces is not None else 1.0)
 
     def mm(extents) -> dict:
         e = np.asarray(extents, float)
-        sigma = np.sqrt((e * rel_sigma) ** 2 + (voxel_m / 2) ** 2 + 2 * pixel_m**2)
+        sigma = np.sqrt((e * rel_sigma) ** 2 + (voxel_m / 2) ** 2 + 2 * side_m**2)
         return {f"extents_{suffix}": [round(float(x) * factor, 3) for x in e],
                 f"sigma_{suffix}": [round(float(s) * factor, 3) for s in sigma]}  # fmt: skip
 
@@ -120,7 +139,10 @@ def object_dimensions(
     if board_frame:
         box = upright_box(v, faces)
         (cx, cy), length, width, height = box["center"], box["length"], box["width"], box["height"]
+        span = upright_box(v) if faces is not None else box  # calipers: rims, tabs, flares
         out["upright"] = {**mm([length, width, height]), "axes": ["length", "width", "height"],
+                          f"span_{suffix}": [round(span[k] * factor, 3)
+                                             for k in ("length", "width", "height")],
                           "yaw_deg": round(box["yaw_deg"], 3),
                           f"footprint_center_{suffix}": [round(cx * factor, 3),
                                                          round(cy * factor, 3)]}  # fmt: skip

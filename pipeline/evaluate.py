@@ -127,6 +127,26 @@ def summarize_scores(scores: Sequence[FrameScore]) -> dict:
             "mask_iou_mean": float(np.mean(ious)) if ious else None}  # fmt: skip
 
 
+MIN_MESH_IOU = 0.7  # a mesh that fits its masks agrees far better: below, the field failed
+
+
+def check_mesh_fits_masks(ious_by_video: dict[str, list[float]]) -> None:
+    """InputError naming the video whose evaluation frames' mask IoU with the mesh's
+    silhouettes falls below MIN_MESH_IOU (a completed run must not be a bad mesh)."""
+    means = {v: float(np.mean(x)) for v, x in ious_by_video.items() if x}
+    if not means:
+        return
+    worst = min(means, key=means.get)
+    if means[worst] < MIN_MESH_IOU:
+        raise InputError(
+            f"the mesh does not fit the masks of video {worst!r}: its silhouettes overlap "
+            f"them at IoU {means[worst]:.2f} over {len(ious_by_video[worst])} evaluation "
+            f"frames (< {MIN_MESH_IOU}), so the fields fitted something else. Look at the "
+            f"masks' contact sheet (data/masks/{worst}/contact_sheet.jpg): they must cover "
+            "the object and only it; draw a tighter box or give the masks"
+        )
+
+
 def score_row(prefix: str, s: FrameScore) -> dict:
     """Per-frame CSV columns of one mesh's score."""
     row = {}
@@ -210,14 +230,17 @@ def _upright_mm(vertices: np.ndarray, faces: np.ndarray | None = None) -> np.nda
 
 
 def extents_error(rec_vertices: np.ndarray, gt_vertices: np.ndarray,
-                  rec_faces: np.ndarray | None = None) -> dict:  # fmt: skip
-    """Upright-box extents (length, width, height) of the mesh (between its sides, as
-    dimensions.json measures them, with ``rec_faces``) vs the truth's (exact: its span)."""
-    rec, gt = _upright_mm(rec_vertices, rec_faces), _upright_mm(gt_vertices)
+                  rec_faces: np.ndarray | None = None,
+                  gt_faces: np.ndarray | None = None) -> dict:  # fmt: skip
+    """Upright-box extents (length, width, height) of the mesh vs the truth's, each
+    measured as dimensions.json does (between the sides, with faces; else the span), and
+    the truth's span (``gt_span_mm``: thin rims and tabs that stand out of a side)."""
+    rec, gt = _upright_mm(rec_vertices, rec_faces), _upright_mm(gt_vertices, gt_faces)
     rel = (rec - gt) / gt
     return {"axes": ["length", "width", "height"], "extents_mm": rec.tolist(),
-            "gt_extents_mm": gt.tolist(), "error_mm": (rec - gt).tolist(),
-            "rel_error": rel.tolist(), "max_abs_rel_error": float(np.abs(rel).max())}  # fmt: skip
+            "gt_extents_mm": gt.tolist(), "gt_span_mm": _upright_mm(gt_vertices).tolist(),
+            "error_mm": (rec - gt).tolist(), "rel_error": rel.tolist(),
+            "max_abs_rel_error": float(np.abs(rel).max())}  # fmt: skip
 
 
 def outline_offsets(views: Sequence[tuple[str, EvalView, np.ndarray]],

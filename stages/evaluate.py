@@ -38,6 +38,7 @@ from pipeline.errors import InputError
 from pipeline.evaluate import (
     Candidate,
     candidates_from_manifest,
+    check_mesh_fits_masks,
     extents_error,
     outline_offsets,
     scale_error,
@@ -158,7 +159,7 @@ def geometry(cfg: EvalParams, gt: GroundTruth, reg: Registration, views, frames_
         out[name] = surface_metrics(v, f, truth.vertices, truth.triangles, cfg.gt_samples,
                                     cfg.seed, cfg.within_m)  # fmt: skip
     rec_v, rec_f = meshes["vertex_colors"]
-    out["extents"] = extents_error(rec_v, truth.vertices, rec_f)
+    out["extents"] = extents_error(rec_v, truth.vertices, rec_f, truth.triangles)
     truth_out = transform_points(invert_similarity(gt_from_out), truth.vertices)  # cameras' frame
     out["outlines_px"] = outline_offsets(evaluated, MeshRenderer(truth_out, truth.triangles))
     if centres:
@@ -240,6 +241,11 @@ def main(params: dict, inputs: dict[str, Path], outputs: dict[str, Path], video=
         scaled = reference_frame(roots["markers"], reg)[0]  # else: SfM units, fit to the truth
         metrics["geometry"] = geometry(cfg, read_ground_truth(gt_path), reg, views,
                                        roots["frames"], meshes, evaluated, scaled)  # fmt: skip
+    ious: dict[str, list[float]] = {}
+    for c, score in zip(chosen, scores["vertex_colors"], strict=True):
+        if score.mask_iou is not None:
+            ious.setdefault(c.video, []).append(score.mask_iou)
+    check_mesh_fits_masks(ious)  # before any output
     metrics["stage_s"] = round(time.perf_counter() - t0, 3)
     write_outputs(outputs, metrics, rows, images)
     t, g = metrics["textured"]["masked"], metrics.get("geometry")

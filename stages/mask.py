@@ -31,7 +31,7 @@ from pipeline.io.stage_inputs import read_cameras, read_frames, read_stage_json
 from pipeline.mask import MaskResult, ScenePoints, given_result, segment_video
 from pipeline.mask.sheet import contact_sheet, encode_jpeg
 from pipeline.mask.views import views_from_cameras
-from pipeline.params import MaskBox, MaskParams, load_params
+from pipeline.params import BoardParams, MaskBox, MaskParams, load_params
 from stages._common import run_stage, split_paths, stage_parser
 
 STAGE = "mask"
@@ -101,7 +101,8 @@ def run(
         result = given_result(registered, masks, shape, p, time.perf_counter() - t0)
         return result.including(names, shape, UNREGISTERED), images
     views = views_from_cameras(cameras.subset(registered), images)
-    result = segment_video(views, p, points=points, table=table, box=box)
+    board = BoardParams(**marker["board"]) if table and marker.get("board") else None
+    result = segment_video(views, p, points=points, table=table, box=box, board=board)
     return result.including(names, shape, UNREGISTERED), images
 
 

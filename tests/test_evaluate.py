@@ -19,6 +19,7 @@ from pipeline.errors import InputError
 from pipeline.evaluate import (
     Candidate,
     candidates_from_manifest,
+    check_mesh_fits_masks,
     extents_error,
     outline_offsets,
     scale_error,
@@ -73,6 +74,22 @@ def test_rerender_of_the_mesh_itself_is_near_exact_and_a_shift_is_not(box_views)
         assert d.errors["frame"].psnr > d.errors["masked"].psnr
         n_union = (d.errors["masked"].n // 3)
         assert n_union > max(v.mask.sum(), 1)
+
+
+def test_a_mesh_that_does_not_fit_its_masks_is_an_error(box_views):
+    """The box's own masks against the box, and against a mesh the size of the scene's
+    other half (what a field fitted to masks that spread over the wall gives)."""
+    box, views = box_views
+    fits = MeshRenderer.from_textured(box)
+    wrong = MeshRenderer.from_textured(box.transformed(make_transform(np.eye(3) * 2.5,
+                                                                      [0.0, 0.0, -0.1])))
+    for renderer, ok in ((fits, True), (wrong, False)):
+        ious = {"upright": [score_frame(renderer, v).mask_iou for v in views], "flipped": [0.97]}
+        if ok:
+            check_mesh_fits_masks(ious)
+        else:
+            with pytest.raises(InputError, match="does not fit the masks of video 'upright'"):
+                check_mesh_fits_masks(ious)
 
 
 def test_boundary_offsets_of_grown_and_shrunk_masks():

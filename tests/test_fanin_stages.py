@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline.dimensions import SIDE_PX
 from pipeline.field.bounds import table_of, table_planes_unit
 from pipeline.geometry import transform_points
 from pipeline.io.atomic import read_json, write_json
@@ -171,7 +172,9 @@ def test_coverage_and_dimensions(fan):
         cfw = gt.videos[v].cam_from_world
         per_frame += list((cfw[:, 2, :3] @ centre + cfw[:, 2, 3]) / (gt.intrinsics.fx / 2))
     assert dims["pixel_mm"] == pytest.approx(1e3 * np.median(per_frame), rel=0.03)
-    assert np.all(sigma * 1e3 >= np.sqrt(2) * dims["pixel_mm"] - 1e-3)  # one per side
+    # a share of a pixel per side, between the mesh's faces
+    assert np.all(sigma * 1e3 >= np.sqrt(2) * SIDE_PX * dims["pixel_mm"] - 1e-3)
+    assert np.all(sigma * 1e3 < np.sqrt(2) * dims["pixel_mm"])  # less than calipers
 
 
 def test_dimensions_of_a_turned_box_are_exact():

@@ -21,12 +21,20 @@ from pipeline.hull import VoxelGrid, carve, render_silhouette
 from pipeline.io.atomic import write_json
 from pipeline.io.mask_box import set_mask_box_text, write_mask_box
 from pipeline.io.masks import read_masks, write_masks
-from pipeline.mask.quality import check_video, flag_frames, mask_stats
+from pipeline.mask.geometric import ScenePoints, object_points
+from pipeline.mask.quality import (
+    board_cover,
+    check_off_board,
+    check_video,
+    flag_frames,
+    mask_stats,
+    points_inside,
+)
 from pipeline.mask.refine import Seeds, fill_holes, largest_component, segment
 from pipeline.mask.region import Region, regrid
 from pipeline.mask.sheet import contact_sheet, encode_jpeg
 from pipeline.mask.views import View, iou, scene_centre
-from pipeline.params import MaskBox, MaskParams, load_params
+from pipeline.params import BoardParams, MaskBox, MaskParams, load_params
 from pipeline.projection import project, project_opencv
 from tests._shared import REPO
 
@@ -181,9 +189,61 @@ def test_video_errors_name_the_cause():
     p = MaskParams()
     with pytest.raises(InputError, match="every one of the 3 masks is empty"):
         check_video(["a", "b", "c"], ["empty mask"] * 3, p)
-    with pytest.raises(InputError, match="touches the image border in all 2 frames"):
+    with pytest.raises(InputError, match="touches the image border in all 2 frames") as err:
         check_video(["a", "b"], ["out of view: x"] * 2, p)
+    assert "margin" in str(err.value)
+    # the object's points well inside the frames: the masks spread (a plain table)
+    with pytest.raises(InputError, match="spread over the table.*textured surface"):
+        check_video(["a", "b"], ["out of view: x"] * 2, p, spread=True)
     check_video(["a", "b"], ["empty mask", None], p)  # one usable frame is enough
+
+
+def test_points_inside_the_frames():
+    views = [View("v", np.zeros((240, 320, 3), np.uint8), K, c) for c in ring_cameras(8)]
+    centre = np.array([[0.0, 0.0, 0.05]])
+    assert points_inside(centre + [[0.01, 0, 0], [0, 0.01, 0.02]], views) == 1.0
+    assert points_inside(centre + [[1.0, 0, 0]], views) == 0.0  # far off: out of every view
+    assert points_inside(np.zeros((0, 3)), views) == 0.0
+
+
+def sfm_scene(rng, top_m: float, n_top: int, n_table: int = 5000) -> ScenePoints:
+    """SfM points in the board frame: a table with noisy heights (sigma 0.7 mm, a heavy
+    tail) over 0.6 m and, at (0.25, 0.05), an object's 90 x 60 mm top face ``top_m`` high."""
+    xy = rng.uniform([-0.1, -0.25], [0.5, 0.35], (n_table, 2))
+    z = 0.0007 * rng.standard_t(3, n_table)
+    top = np.c_[rng.uniform([0.205, 0.02], [0.295, 0.08], (n_top, 2)),
+                top_m + 0.0007 * rng.standard_normal(n_top)]  # fmt: skip
+    xyz = np.r_[np.c_[xy, z], top]
+    return ScenePoints(xyz, np.full(len(xyz), 0.5), np.full(len(xyz), 5))
+
+
+def test_object_points_find_a_thin_object_and_not_table_noise():
+    p, centre = MaskParams(), np.array([0.25, 0.05, 0.0])
+    rng = np.random.default_rng(0)
+    thin = object_points(sfm_scene(rng, 0.005, 130), centre, p)  # a 5 mm thick object
+    assert len(thin) >= 100 and np.allclose(np.median(thin, 0), [0.25, 0.05, 0.005], atol=0.005)
+    tall = object_points(sfm_scene(rng, 0.1, 60), centre, p)
+    assert np.median(tall[:, 2]) > 0.09
+    with pytest.raises(InputError, match="no cluster of SfM points stands"):
+        object_points(sfm_scene(rng, 0.005, 0), centre, p)  # the noise's tail alone
+
+
+def test_a_region_that_takes_in_the_board_is_an_error():
+    board = BoardParams(squares_x=7, squares_y=5, square_m=0.035)  # pattern -35..210 x -35..140 mm
+    grid = VoxelGrid(np.array([-0.1, -0.1, 0.0]), 0.005, (80, 60, 20))
+    x, y, z = np.meshgrid(*grid.axes(), indexing="ij")
+
+    def region(lo, hi) -> Region:
+        occ = (x > lo[0]) & (x < hi[0]) & (y > lo[1]) & (y < hi[1]) & (z < 0.05)
+        return Region(grid, occ, np.zeros((0, 3)), table=True)
+
+    beside = region((0.2, 0.1), (0.26, 0.17))  # a box standing over the board's corner
+    sheet = region((-0.04, -0.04), (0.215, 0.145))  # the whole sheet taken in
+    assert board_cover(beside, board) == pytest.approx(0.01 * 0.04 / (0.245 * 0.175), abs=0.01)
+    assert board_cover(sheet, board) == pytest.approx(1.0, abs=0.03)
+    check_off_board(beside, board)
+    with pytest.raises(InputError, match="take in the board.*beside the board"):
+        check_off_board(sheet, board)
 
 
 def test_mask_files_round_trip_and_errors(tmp_path):

@@ -98,19 +98,24 @@ def test_summary_medians_and_pass_rates_are_the_known_ones():
     assert got["extent axes within 2 sigma"] == (pytest.approx(6 / 9), False)
     assert got["scale error each (board in view)"] == (1.0, True)  # b: board in 10 % only
     assert got["masked PSNR median (dB)"] == (22.0, True)
-    assert got["extent sigma <= 1 % of the extent"][0] is None  # no record has GT extents
+    assert got["extent sigma <= 1 % of the extent (box, 640 px)"][0] is None  # no GT extents
 
 
 def test_sigma_check_and_real_photos_stand_apart():
-    box = record("box", 0.2, 0.99, 22.0) | {"gt_extents_mm": [70.0, 50.0, 110.0]}
+    box = record("box", 0.2, 0.99, 22.0) | {"gt_extents_mm": [70.0, 50.0, 110.0],
+                                            "box_like": True}  # fmt: skip
+    thin = record("thin", 0.2, 0.99, 22.0) | {"gt_extents_mm": [90.0, 60.0, 5.0]}
     real = spec.empty_record("dtu", "real", None) | {"completed": True, "real": True,
                                                    "masked_psnr_db": 15.0}  # fmt: skip
-    got = {c["check"]: (c["value"], c["pass"]) for c in summary.checks([box, real], T)}
-    # sigma 1 mm: within 1 % of the 110 mm height only
-    assert got["extent sigma <= 1 % of the extent"] == (pytest.approx(1 / 3), False)
+    got = {c["check"]: (c["value"], c["pass"]) for c in summary.checks([box, thin, real], T)}
+    # sigma 1 mm: within 1 % of the 110 mm height only; the thin box is not box-like
+    assert got["extent sigma <= 1 % of the extent (box, 640 px)"] == (pytest.approx(1 / 3), False)
     assert got["real photos: held-out masked PSNR each"] == (0.0, False)  # 15 < 16.8 dB
     assert got["chamfer each <= bound"] == (1.0, True)  # the real row has no Chamfer to judge
     assert summary.summarize([box, real], T)["medians"]["masked_psnr_db"] == 22.0
+    suite = spec.load_suite()
+    assert spec.box_like(suite, "box") and spec.box_like(suite, "hard_light")
+    assert not any(spec.box_like(suite, n) for n in ("can", "thin_flat", "hd_720p", "dtu37"))
 
 
 def test_table_has_a_row_per_capture_with_reasons(tmp_path):
@@ -152,3 +157,28 @@ def test_suite_stage_command_and_deps_match_the_code(name):
     assert not missing, f"benchmarks/suite/dvc.yaml stage {name} lacks deps: {missing}"
     if name != "run":  # run's pipeline/ and stages/ deps are the project copy's `dvc repro`
         assert not unused_code_deps(body["deps"], CODE, files)
+
+
+def test_code_version_is_dirty_for_code_not_for_the_suite_lock(tmp_path):
+    import subprocess
+
+    from benchmarks.bench_demo import git_env
+    from benchmarks.suite.run import LOCK, code_version
+
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, env=git_env(), check=True,
+                       capture_output=True)  # fmt: skip
+
+    (tmp_path / LOCK).parent.mkdir(parents=True)
+    (tmp_path / LOCK).write_text("stages: {}\n")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    git("init", "-q")
+    git("add", "-A")
+    git("commit", "-qm", "first")
+    rev = code_version(tmp_path)
+    assert rev and not rev.endswith("-dirty")
+    (tmp_path / LOCK).write_text("stages: {run@box: {}}\n")  # a capture's stage finished
+    (tmp_path / "untracked.txt").write_text("")
+    assert code_version(tmp_path) == rev
+    (tmp_path / "code.py").write_text("x = 2\n")
+    assert code_version(tmp_path) == f"{rev}-dirty"

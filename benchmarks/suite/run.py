@@ -21,6 +21,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 import yaml
@@ -80,11 +81,19 @@ def make_real_project(root: Path, capture: Path, params: dict, spec: RealSpec) -
         subprocess.run(cmd, cwd=root, env=git_env(), check=True, capture_output=True)
 
 
-def code_version() -> str | None:
-    """The checkout the capture ran with (``git describe --always --dirty``), or None."""
-    proc = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=REPO, text=True,
-                          capture_output=True)  # fmt: skip
-    return proc.stdout.strip() or None
+LOCK = "benchmarks/suite/dvc.lock"  # the suite's own bookkeeping: not the code under test
+
+
+def code_version(repo: Path = REPO) -> str | None:
+    """The checkout the capture ran with (``git describe --always``, ``-dirty`` when a
+    tracked file other than the suite's lock differs), or None outside git."""
+    run = partial(subprocess.run, cwd=repo, text=True, capture_output=True)
+    rev = run(["git", "describe", "--always"]).stdout.strip()
+    if not rev:
+        return None
+    changed = run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                   f":(exclude){LOCK}"]).stdout.strip()  # fmt: skip
+    return f"{rev}-dirty" if changed else rev
 
 
 def size_px(suite: SuiteParams, name: str, capture: Path) -> list[int] | None:

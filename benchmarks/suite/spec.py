@@ -206,3 +206,13 @@ def object_spec(suite: SuiteParams, name: str) -> ObjectSpec:
         return ObjectSpec(label=name, source=cap.real.path)
     source = cap.mesh or {**suite.base, **cap.synth}.get("object", "procedural:box")
     return ObjectSpec(label=name, source=source)
+
+
+def box_like(suite: SuiteParams, name: str) -> bool:
+    """The σ target's captures: the procedural carton (any scale), 640 px on the long side."""
+    cap = suite.captures[name]
+    if cap.real or cap.mesh or cap.box_size_m:
+        return False
+    settings = synth_settings(suite, name)
+    return (settings.get("object", "procedural:box") == "procedural:box"
+            and max(settings["width_px"], settings["height_px"]) == 640)  # fmt: skip

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from benchmarks.suite._stage import cli
-from benchmarks.suite.spec import SuiteParams, Targets, empty_record
+from benchmarks.suite.spec import SuiteParams, Targets, box_like, empty_record
 from pipeline.io.atomic import atomic_file, read_json, write_json
 
 MEDIANS = ("chamfer_mm", "completeness_2mm", "scale_err_rel", "registration_err_deg",
@@ -32,8 +32,9 @@ def load_records(suite: SuiteParams, folder: Path) -> list[dict]:
     out = []
     for name, cap in suite.captures.items():
         path = Path(folder) / f"{name}.json"
-        out.append(read_json(path) if path.is_file() else
-                   empty_record(name, cap.conditions, "not run") | {"skipped": True})  # fmt: skip
+        rec = read_json(path) if path.is_file() else (
+            empty_record(name, cap.conditions, "not run") | {"skipped": True})  # fmt: skip
+        out.append(rec | {"box_like": box_like(suite, name)})
     return out
 
 
@@ -80,8 +81,9 @@ def checks(records: list[dict], t: Targets) -> list[dict]:
                                      for r in done]), 1.0, ">="),
         ("extent axes within 2 sigma", share([a for r in done for a in _axes_within(r, t)]),
          t.extent_axes_frac, ">="),
-        ("extent sigma <= 1 % of the extent", share([s <= t.sigma_extent_frac * e for r in done
-                                                     for e, s in _sigma_axes(r)]), 1.0, ">="),
+        ("extent sigma <= 1 % of the extent (box, 640 px)",
+         share([s <= t.sigma_extent_frac * e for r in done if r.get("box_like")
+                for e, s in _sigma_axes(r)]), 1.0, ">="),
         ("scale error each (board in view)", share([r["scale_err_rel"] is not None and
                                                     abs(r["scale_err_rel"]) <= t.scale_err_rel
                                                     for r in with_board]), 1.0, ">="),

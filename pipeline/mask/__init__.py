@@ -29,10 +29,17 @@ from pipeline.mask.consensus import consensus_cut
 from pipeline.mask.geometric import NO_POINTS_HINT, ScenePoints, geometric_region, object_points
 from pipeline.mask.plane import TableCue
 from pipeline.mask.propagate import Refined, refine
-from pipeline.mask.quality import check_video, flag_frames, mask_stats, video_metrics
+from pipeline.mask.quality import (
+    check_off_board,
+    check_video,
+    flag_frames,
+    mask_stats,
+    points_inside,
+    video_metrics,
+)
 from pipeline.mask.refine import clean
 from pipeline.mask.views import View, scene_centre
-from pipeline.params import MaskBox, MaskParams
+from pipeline.params import BoardParams, MaskBox, MaskParams
 
 __all__ = ["MaskResult", "ScenePoints", "View", "segment_video"]
 
@@ -183,9 +190,10 @@ def segment_video(
     points: ScenePoints | None = None,
     table: bool = False,
     box: MaskBox | None = None,
+    board: BoardParams | None = None,
 ) -> MaskResult:
-    """Masks of all views (world = board frame with the table at z = 0 when ``table``).
-    InputError when nothing usable comes out."""
+    """Masks of all views (world = board frame with the table at z = 0 when ``table``;
+    ``board``: the board printed there). InputError when nothing usable comes out."""
     t0 = time.perf_counter()
     if not views:
         raise InputError("no registered frame to mask")
@@ -207,7 +215,11 @@ def segment_video(
     names = [v.name for v in views]
     stats = [mask_stats(m) for m in masks]
     flags = flag_frames(stats, agreement, p)
-    check_video(names, flags, p)
+    # the object in view but its masks at the border: they spread (a plain table)
+    spread = p.method == "geometric" and points_inside(res.region.points, views) > 0.5
+    check_video(names, flags, p, spread)
+    if p.method != "sam2" and table and board is not None:
+        check_off_board(res.region, board)
     return MaskResult(p.method, names, masks, flags, stats, agreement, prompt, rounds,
                       time.perf_counter() - t0)  # fmt: skip
 

@@ -34,7 +34,9 @@ from pipeline.mask.views import View
 from pipeline.params import MaskParams
 from pipeline.projection import project
 
-RISE = 3  # an object's cluster rises this many min_height_m above the table
+RISE = 3  # an object's cluster rises this many min_height_m above the table ...
+FLAT_SHARE = 0.5  # ... or, flat, holds this share of the points above it (noise is scattered)
+FLAT_MIN_POINTS = 30  # ... and this many: a thin object's textured top, not a noise clump
 GROW_ROUNDS = 3  # the first region's box grows at most this often ...
 GROW_FRAC = 0.5  # ... by this share of its size, on each side the region touches
 # The first region's carve (the plain table cue) loses the object's lowest centimetre
@@ -85,11 +87,16 @@ def clusters(points: np.ndarray, eps_m: float, min_points: int) -> list[np.ndarr
     return sorted(found, key=len, reverse=True)
 
 
-def pick_object(found: list[np.ndarray], centre: np.ndarray, p: MaskParams) -> np.ndarray | None:
+def pick_object(
+    found: list[np.ndarray], centre: np.ndarray, p: MaskParams, n_candidates: int
+) -> np.ndarray | None:
     """The cluster nearest the scene centre (horizontally) among the substantial ones: at
-    least a quarter of the biggest, and rising RISE x min_height_m above the table (flat
-    clusters just above it are table noise, e.g. on the board's repetitive pattern)."""
-    standing = [c for c in found if c[:, 2].max() >= RISE * p.min_height_m]
+    least a quarter of the biggest, and rising RISE x min_height_m above the table. Flat
+    clusters just above it are table noise (e.g. on the board's repetitive pattern), unless
+    one holds FLAT_SHARE of the ``n_candidates`` points and FLAT_MIN_POINTS: a thin
+    object's top face."""
+    flat_min = max(FLAT_SHARE * n_candidates, FLAT_MIN_POINTS)
+    standing = [c for c in found if c[:, 2].max() >= RISE * p.min_height_m or len(c) >= flat_min]
     if not standing:
         return None
     biggest = max(len(c) for c in standing)
@@ -102,13 +109,14 @@ def object_points(points: ScenePoints, centre: np.ndarray, p: MaskParams) -> np.
     """[M, 3] SfM points on the object; InputError when nothing stands on the table."""
     cand = candidate_points(points, centre, p)
     found = clusters(cand, p.cluster_eps_m, p.cluster_min_points)
-    obj = pick_object(found, centre, p) if found else None
+    obj = pick_object(found, centre, p, len(cand)) if found else None
     if obj is None:
         raise InputError(
             f"no cluster of SfM points stands above the table plane ({len(cand)} points higher "
             f"than mask.min_height_m = {p.min_height_m} m within mask.max_radius_m = "
             f"{p.max_radius_m} m of the scene centre, of {len(points.xyz)}; a cluster needs "
-            f"mask.cluster_min_points = {p.cluster_min_points} rising {RISE} x min_height_m): "
+            f"mask.cluster_min_points = {p.cluster_min_points} rising {RISE} x min_height_m, or "
+            f"holding {FLAT_SHARE:.0%} of those points and {FLAT_MIN_POINTS}): "
             f"is the object textured and in view? Otherwise {NO_POINTS_HINT}"
         )
     return obj

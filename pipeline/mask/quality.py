@@ -11,10 +11,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.board import board_points
 from pipeline.errors import InputError
-from pipeline.params import MaskParams
+from pipeline.mask.region import Region
+from pipeline.mask.views import View, project
+from pipeline.params import BoardParams, MaskParams
 
 NEIGHBOURS = 3  # frames on each side for the area-collapse test
+BOARD_COVER_MAX = 0.5  # an object beside the board (or at its edge) covers a few per cent
 
 
 def mask_stats(mask: np.ndarray) -> dict:
@@ -59,8 +63,11 @@ def flag_frames(
     return flags
 
 
-def check_video(names: list[str], flags: list[str | None], p: MaskParams) -> None:
-    """InputError when no frame is usable, naming the commonest reason and what to do."""
+def check_video(
+    names: list[str], flags: list[str | None], p: MaskParams, spread: bool = False
+) -> None:
+    """InputError when no frame is usable, naming the commonest reason and what to do;
+    ``spread``: the object's SfM points lie well inside the frames the masks leave."""
     if any(f is None for f in flags):
         return
     if all(f == "empty mask" for f in flags):
@@ -69,6 +76,14 @@ def check_video(names: list[str], flags: list[str | None], p: MaskParams) -> Non
             "box (videos.<id>.mask_box, `neuralmeshing select-box <video>`) and mask.method: box"
         )
     if all(f is not None and f.startswith("out of view") for f in flags):
+        if spread:
+            raise InputError(
+                f"the masks spread over the table to the image border in all {len(names)} "
+                "frames, though the object's SfM points lie inside them: the geometric "
+                "masks tell table from object by the table's texture, and this table has "
+                "too little (a plain surface). Film on a textured surface (a newspaper or a "
+                "patterned cloth under the object and the board)"
+            )
         raise InputError(
             f"the object touches the image border in all {len(names)} frames (masks cover "
             f"more than mask.out_of_view_border_frac = {p.out_of_view_border_frac} of it): "
@@ -77,6 +92,45 @@ def check_video(names: list[str], flags: list[str | None], p: MaskParams) -> Non
         )
     sample = "; ".join(f"{n}: {f}" for n, f in list(zip(names, flags, strict=True))[:4])
     raise InputError(f"no usable mask in {len(names)} frames ({sample}, ...)")
+
+
+def points_inside(points: np.ndarray, views: list[View], margin_frac: float = 0.1) -> float:
+    """Share of the views that see all ``points`` [N, 3] in front, inside the image and
+    ``margin_frac`` of its size away from the border (no points: 0)."""
+    if len(points) == 0:
+        return 0.0
+    inside = []
+    for view in views:
+        h, w = view.shape
+        uv, depth = project(points, view.intr, view.cam_from_world)
+        lo, hi = margin_frac * np.array([w, h]), (1 - margin_frac) * np.array([w, h])
+        inside.append(bool(np.all(depth > 0) and np.all((uv >= lo) & (uv <= hi))))
+    return float(np.mean(inside))
+
+
+def board_cover(region: Region, board: BoardParams) -> float:
+    """Share of the board's printed pattern (z = 0, world = board frame) under the
+    region's footprint."""
+    pts = board_points(board)[:, :2]
+    lo, hi = pts.min(0) - board.square_m, pts.max(0) + board.square_m  # the outer squares
+    x, y, _ = region.grid.axes()
+    foot = region.occupied.any(axis=2)  # [nx, ny]
+    inside = ((x >= lo[0]) & (x <= hi[0]))[:, None] & ((y >= lo[1]) & (y <= hi[1]))[None]
+    area = np.count_nonzero(foot & inside) * region.grid.voxel_m**2
+    return float(area / np.prod(hi - lo))
+
+
+def check_off_board(region: Region, board: BoardParams) -> None:
+    """InputError when the object's region takes in the board: it stands on the board,
+    whose plain squares and margin the table cue cannot tell from an object."""
+    cover = board_cover(region, board)
+    if cover > BOARD_COVER_MAX:
+        raise InputError(
+            f"the masks take in the board: the object's region covers {100 * cover:.0f} % of "
+            "the board's printed pattern, so the object stands on the board and its plain "
+            "squares and paper pass for the object. Film it again with the object beside "
+            "the board (a few cm off its edge), not on it"
+        )
 
 
 def video_metrics(
