@@ -92,7 +92,9 @@ def minimal_box(points: np.ndarray) -> o3d.geometry.OrientedBoundingBox:
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
     if len(p) > OBB_POINTS:
         cloud = cloud.farthest_point_down_sample(OBB_POINTS)
-    return o3d.geometry.OrientedBoundingBox.create_from_points_minimal(cloud.points)
+    # its search warns of the non-orthogonal candidates it rejects; the box it returns is fine
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        return o3d.geometry.OrientedBoundingBox.create_from_points_minimal(cloud.points)
 
 
 def pixel_at_object_m(

@@ -163,21 +163,24 @@ def test_code_version_is_dirty_for_code_not_for_the_suite_lock(tmp_path):
     import subprocess
 
     from benchmarks.bench_demo import git_env
-    from benchmarks.suite.run import LOCK, code_version
+    from benchmarks.suite.run import BOOKKEEPING, code_version
 
     def git(*args):
         subprocess.run(["git", *args], cwd=tmp_path, env=git_env(), check=True,
                        capture_output=True)  # fmt: skip
 
-    (tmp_path / LOCK).parent.mkdir(parents=True)
-    (tmp_path / LOCK).write_text("stages: {}\n")
+    lock, record = tmp_path / BOOKKEEPING[0], tmp_path / BOOKKEEPING[1] / "default" / "box.json"
+    for path in (lock, record):
+        path.parent.mkdir(parents=True)
+        path.write_text("{}\n")
     (tmp_path / "code.py").write_text("x = 1\n")
     git("init", "-q")
     git("add", "-A")
     git("commit", "-qm", "first")
     rev = code_version(tmp_path)
     assert rev and not rev.endswith("-dirty")
-    (tmp_path / LOCK).write_text("stages: {run@box: {}}\n")  # a capture's stage finished
+    lock.write_text("stages: {run@box: {}}\n")  # a capture's stage finished
+    record.unlink()  # DVC deletes the record it is about to rerun
     (tmp_path / "untracked.txt").write_text("")
     assert code_version(tmp_path) == rev
     (tmp_path / "code.py").write_text("x = 2\n")

@@ -81,18 +81,20 @@ def make_real_project(root: Path, capture: Path, params: dict, spec: RealSpec) -
         subprocess.run(cmd, cwd=root, env=git_env(), check=True, capture_output=True)
 
 
-LOCK = "benchmarks/suite/dvc.lock"  # the suite's own bookkeeping: not the code under test
+# the suite's own bookkeeping, not the code under test: DVC rewrites the lock and deletes
+# a capture's record before its run
+BOOKKEEPING = ("benchmarks/suite/dvc.lock", "benchmarks/results/suite")
 
 
 def code_version(repo: Path = REPO) -> str | None:
     """The checkout the capture ran with (``git describe --always``, ``-dirty`` when a
-    tracked file other than the suite's lock differs), or None outside git."""
+    tracked file outside the suite's BOOKKEEPING differs), or None outside git."""
     run = partial(subprocess.run, cwd=repo, text=True, capture_output=True)
     rev = run(["git", "describe", "--always"]).stdout.strip()
     if not rev:
         return None
     changed = run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
-                   f":(exclude){LOCK}"]).stdout.strip()  # fmt: skip
+                   *[f":(exclude){p}" for p in BOOKKEEPING]]).stdout.strip()  # fmt: skip
     return f"{rev}-dirty" if changed else rev
 
 
