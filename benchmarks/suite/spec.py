@@ -210,9 +210,7 @@ def object_spec(suite: SuiteParams, name: str) -> ObjectSpec:
 
 def box_like(suite: SuiteParams, name: str) -> bool:
     """The σ target's captures: the procedural carton (any scale), 640 px on the long side."""
-    cap = suite.captures[name]
-    if cap.real or cap.mesh or cap.box_size_m:
+    if suite.captures[name].box_size_m or object_spec(suite, name).source != "procedural:box":
         return False
     settings = synth_settings(suite, name)
-    return (settings.get("object", "procedural:box") == "procedural:box"
-            and max(settings["width_px"], settings["height_px"]) == 640)  # fmt: skip
+    return max(settings["width_px"], settings["height_px"]) == 640
